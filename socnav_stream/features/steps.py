@@ -1,0 +1,271 @@
+"""Per-step SN26 quantities (SN26_SPEC §B.2–§B.8), vectorised over steps, people, objects and walls.
+
+Two modes:
+
+``reference`` (default) reproduces the original pipeline, oddities included, because published
+checkpoints were trained on exactly these inputs:
+  * sub-sampling with a plain ``t - last_t >= 0.1`` (float-fragile: 84 of 132 frames at 10 Hz kept);
+  * robot velocities from the previous *raw* frame, not the previous kept one;
+  * ``pos_threshold + 0.1`` m in success and in feature 35;
+  * object and wall distances against the 64-gon shapely made of the robot disc; walls rounded to 0.01 m;
+  * distances use the disc of radius length/2, TTC the half-diagonal sqrt(l² + w²)/2;
+  * path efficiency NaN when the robot starts exactly on the goal;
+  * duplicate person ids: TTC velocity from the first entry with that id in the previous kept frame.
+
+``clean`` applies the recommended fixes (never use it with a checkpoint trained on reference inputs):
+  * frames whose timestamp does not increase are dropped; sub-sampling has a 1e-9 s tolerance;
+  * velocities from the previous kept frame (the same Δt as TTC and distance travelled);
+  * no +0.1 m on the position threshold;
+  * exact discs; one robot radius for distances and TTC (length/2 for circles, half-diagonal otherwise);
+  * wall distances are not rounded;
+  * path efficiency is 1 when the robot starts on the goal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from socnav_stream.errors import EpisodeRejected
+from socnav_stream.features import geometry as geo
+from socnav_stream.features.arrays import CIRCLE, EpisodeArrays
+
+Mode = Literal["reference", "clean"]
+MODES: tuple[str, ...] = ("reference", "clean")
+
+FRAME_THRESHOLD = 0.1
+HUMAN_RADIUS = 0.3
+EPS = 0.01
+SOCIAL_A = 0.4
+SOCIAL_B = 0.4 * 1.5  # 0.6000000000000001, kept for parity
+SOCIAL_C = 0.4 * 2.0
+POS_THRESHOLD_OFFSET = 0.1
+CLEAN_TOLERANCE = 1e-9
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def subsample(t: np.ndarray, threshold: float = FRAME_THRESHOLD, mode: Mode = "reference") -> np.ndarray:
+    """Raw indices of the kept frames (§B.2). The first and the last raw frame are always kept."""
+    n = len(t)
+    tol = CLEAN_TOLERANCE if mode == "clean" else 0.0
+    kept = []
+    last = -np.inf
+    ts = t.tolist()
+    for i, ti in enumerate(ts):
+        if ti - last >= threshold - tol or i == n - 1:
+            kept.append(i)
+            last = ti
+    return np.asarray(kept, dtype=np.int64)
+
+
+def _increasing(t: np.ndarray) -> np.ndarray:
+    """Indices of frames whose timestamp exceeds every earlier one (clean mode's ordering repair)."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=np.int64)
+    prev_max = np.maximum.accumulate(np.concatenate([[-np.inf], t[:-1]]))
+    return np.flatnonzero(t > prev_max)
+
+
+def accelerations(vx: np.ndarray, vy: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Δv/Δt over consecutive kept steps; a_0 = 0 (the reference uses v_{-1} = v_0, t_{-1} = t_0 - 1)."""
+    dt = np.diff(t, prepend=t[0] - 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ax = np.diff(vx, prepend=vx[0]) / dt
+        ay = np.diff(vy, prepend=vy[0]) / dt
+    return ax, ay
+
+
+@dataclass
+class Steps:
+    """Everything per kept step that the features and the analytic metrics need (unnormalised)."""
+
+    index: np.ndarray  # raw frame index of each kept step
+    n_raw: int
+    t: np.ndarray
+    world: np.ndarray  # (T, 3) robot x, y, heading in the world frame
+    values: dict[str, np.ndarray]  # the 37 non-context features by name, float64
+    people_count: np.ndarray  # (T,) people present at each kept step
+    person_ids: frozenset[float]
+    flags: tuple[str, ...] = ()  # e.g. "path-efficiency-nan"
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+
+def _ttc(cx, cy, vx, vy, radius):
+    """Time to collision, fear and panic per human (§B.5). -1 means 'not applicable'."""
+    cc = cx * cx + cy * cy
+    cv = cx * vx + cy * vy
+    vv = vx * vx + vy * vy
+    rr = radius * radius
+    ttc = np.full(cc.shape, -1.0)
+    panic = np.full(cc.shape, -1.0)
+    overlap = cc < rr
+    closing = ~overlap & (cv > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = cv * cv - vv * (cc - rr)
+        hit = closing & (f > 0)
+        ttc = np.where(hit, (cv - np.sqrt(np.where(hit, f, 0.0))) / vv, ttc)
+        ttc = np.where(overlap, 0.0, ttc)
+        miss = closing & ~(f > 0)
+        g = np.sqrt(np.where(miss, vv * cc - cv * cv, 0.0))
+        margin = g - np.sqrt(vv) * radius
+        ok = miss & (margin > EPS)
+        panic = np.where(ok, np.sqrt(np.where(ok, vv / cc, 0.0)) * g / np.where(ok, margin, 1.0), panic)
+        fear = np.where(ttc > EPS, 1.0 / np.where(ttc > EPS, ttc, 1.0), np.where(ttc >= 0, 10.0, -1.0))
+    return ttc, fear, panic
+
+
+def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: float = FRAME_THRESHOLD) -> Steps:
+    if mode not in MODES:
+        raise ValueError(f"unknown feature mode {mode!r} (use one of {', '.join(MODES)})")
+    clean = mode == "clean"
+    if ep.n == 0:
+        raise EpisodeRejected("empty sequence: an episode needs at least 2 frames")
+    if clean:
+        ep = ep.take(_increasing(ep.t))
+    elif ep.n >= 2 and ep.t[-1] == ep.t[-2]:
+        raise EpisodeRejected("the last two frames have the same timestamp (division by zero in the reference)")
+    n_raw = ep.n
+    kept = subsample(ep.t, frame_threshold, mode)
+    if len(kept) < 2:
+        raise EpisodeRejected(f"only {len(kept)} kept step(s) after sub-sampling: needs at least 2")
+    T = len(kept)
+    t = ep.t[kept]
+    rx, ry, ra, rl, rw = (ep.robot[kept, c] for c in range(5))
+    gx, gy, ga, gpos, gang = (ep.goal[kept, c] for c in range(5))
+    pk = np.concatenate([kept[:1], kept[:-1]])  # previous kept frame (itself at k = 0)
+
+    # robot velocity (§B.3)
+    ref = pk if clean else np.maximum(kept - 1, 0)
+    dt_v = ep.t[kept] - ep.t[ref]
+    dt_v[0] = np.inf  # t_0 - (-inf): all velocities of the first step are exactly 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vx = (rx - ep.robot[ref, 0]) / dt_v
+        vy = (ry - ep.robot[ref, 1]) / dt_v
+        va = wrap(ra - ep.robot[ref, 2]) / dt_v
+    travelled = np.hypot(rx - ep.robot[pk, 0], ry - ep.robot[pk, 1])
+
+    # goal frame (§B.7); ω is unchanged
+    c, s = np.cos(-ga), np.sin(-ga)
+    dx, dy = rx - gx, ry - gy
+    gfx, gfy = dx * c - dy * s, dx * s + dy * c
+    gfa = wrap(ra - ga)
+    gvx, gvy = vx * c - vy * s, vx * s + vy * c
+    ax, ay = accelerations(gvx, gvy, t)
+
+    # radii
+    if clean:
+        r_dist = rl / 2.0 if ep.robot_circle else np.hypot(rl, rw) / 2.0
+        r_ttc = r_dist + HUMAN_RADIUS
+    else:
+        r_dist = rl / 2.0
+        r_ttc = HUMAN_RADIUS + np.sqrt(rl * rl + rw * rw) / 2.0
+
+    # humans (§B.4, §B.5)
+    H = ep.people[kept]
+    hm = ep.people_mask[kept]
+    hx, hy = H[..., 1], H[..., 2]
+    d_centre = np.hypot(hx - rx[:, None], hy - ry[:, None])
+    d_h = np.maximum(0.0, d_centre - (r_dist[:, None] + HUMAN_RADIUS))
+    dt_k = t - ep.t[pk]
+    moving = dt_k > 0
+    safe_dt = np.where(moving, dt_k, 1.0)
+    vrx = np.where(moving, (rx - ep.robot[pk, 0]) / safe_dt, 0.0)
+    vry = np.where(moving, (ry - ep.robot[pk, 1]) / safe_dt, 0.0)
+    Hp = ep.people[pk]
+    hpm = ep.people_mask[pk]
+    same = (H[..., 0][:, :, None] == Hp[..., 0][:, None, :]) & hpm[:, None, :]
+    found = same.any(axis=-1) & moving[:, None]
+    first = same.argmax(axis=-1)
+    px_prev = np.take_along_axis(Hp[..., 1], first, axis=1)
+    py_prev = np.take_along_axis(Hp[..., 2], first, axis=1)
+    vhx = np.where(found, (hx - px_prev) / safe_dt[:, None], 0.0)
+    vhy = np.where(found, (hy - py_prev) / safe_dt[:, None], 0.0)
+    ttc, fear, panic = _ttc(hx - rx[:, None], hy - ry[:, None], vrx[:, None] - vhx, vry[:, None] - vhy,
+                            r_ttc[:, None])
+
+    inf = np.inf
+    hum_exists = hm.any(axis=1)
+    dist_hum = np.where(hm, d_h, inf).min(axis=1, initial=inf)
+    near = {x: np.sum(hm & (d_h < thr), axis=1).astype(float)
+            for x, thr in (("A", SOCIAL_A), ("B", SOCIAL_B), ("C", SOCIAL_C))}
+    min_ttc = np.where(hm & (ttc >= 0), ttc, inf).min(axis=1, initial=inf)
+    max_fear = np.where(hm, np.maximum(fear, 0.0), 0.0).max(axis=1, initial=0.0)
+    max_panic = np.where(hm, np.maximum(panic, 0.0), 0.0).max(axis=1, initial=0.0)
+
+    # objects
+    O = ep.objects[kept]
+    om = ep.objects_mask[kept]
+    if O.shape[1]:
+        cx_, cy_, rr_ = (np.broadcast_to(a[:, None], om.shape) for a in (rx, ry, r_dist))
+        ox, oy, oa, ol, ow, kind = (O[..., i] for i in range(6))
+        if clean:
+            d_circ = geo.disc_disc_distance(cx_, cy_, rr_, ox, oy, ol / 2.0)
+            d_rect = geo.rectangle_disc_distance(ox, oy, oa, ol, ow, cx_, cy_, rr_)
+        else:
+            d_circ = geo.polygon_polygon_distance(cx_, cy_, rr_, ox, oy, ol / 2.0)
+            d_rect = geo.rectangle_polygon_distance(ox, oy, oa, ol, ow, cx_, cy_, rr_)
+        d_o = np.where(kind == CIRCLE, d_circ, d_rect)
+        dist_obj = np.where(om, d_o, inf).min(axis=1, initial=inf)
+    else:
+        dist_obj = np.full(T, inf)
+
+    # walls
+    W = ep.walls
+    if len(W):
+        a = [np.broadcast_to(W[None, :, i], (T, len(W))) for i in range(4)]
+        cx_, cy_, rr_ = (np.broadcast_to(v[:, None], (T, len(W))) for v in (rx, ry, r_dist))
+        if clean:
+            d_w = geo.segment_disc_distance(*a, cx_, cy_, rr_)
+        else:
+            d_w = np.round(geo.segment_polygon_distance(*a, cx_, cy_, rr_), 2)
+        dist_wall = d_w.min(axis=1)
+    else:
+        dist_wall = np.full(T, inf)
+
+    # goal, success, path (§B.8, §B.11)
+    th_p = gpos if clean else gpos + POS_THRESHOLD_OFFSET
+    dist_goal = np.sqrt(gfx * gfx + gfy * gfy)
+    success = (dist_goal < th_p) & (np.abs(wrap(gfa - 0.0)) < gang)
+    flags: list[str] = []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        path_eff = np.clip(dist_goal[0] / np.cumsum(travelled), 0.0, 1.0)
+    if np.isnan(path_eff).any():
+        if clean:
+            path_eff = np.where(np.isnan(path_eff), 1.0, path_eff)
+        else:
+            flags.append("path-efficiency-nan")
+    last = kept[-1]
+    values = {
+        "robot_x": gfx, "robot_y": gfy, "robot_a": gfa, "speed_x": gvx, "speed_y": gvy, "speed_a": va,
+        "acceleration_x": ax, "acceleration_y": ay,
+        "success": success.astype(float), "hum_exists": hum_exists.astype(float),
+        "wall_exists": np.full(T, 1.0 if len(W) else 0.0),
+        "dist_nearest_hum": dist_hum, "dist_nearest_obj": dist_obj, "dist_wall": dist_wall,
+        "dist_goal": dist_goal,
+        "hum_collision_flag": (dist_hum <= 0).astype(float),
+        "object_collision_flag": (dist_obj <= 0).astype(float),
+        "wall_collision_flag": (dist_wall <= 0).astype(float),
+        "social_space_intrusionA": (dist_hum < SOCIAL_A).astype(float),
+        "social_space_intrusionB": (dist_hum < SOCIAL_B).astype(float),
+        "social_space_intrusionC": (dist_hum < SOCIAL_C).astype(float),
+        "num_near_humansA": near["A"], "num_near_humansB": near["B"], "num_near_humansC": near["C"],
+        "num_near_humansA2": near["A"] ** 2, "num_near_humansB2": near["B"] ** 2,
+        "num_near_humansC2": near["C"] ** 2,
+        "min_time_to_collision": min_ttc, "min_time_to_collision2": min_ttc * min_ttc,
+        "max_fear": max_fear, "max_panic": max_panic,
+        "global_dist_nearest_hum": np.minimum.accumulate(dist_hum),
+        "path_efficiency_ratio": path_eff,
+        "step_ratio": kept / float(last) if last else np.zeros(T),
+        "episode_end": (np.arange(T) == T - 1).astype(float),
+        "goal_pos_threshold": th_p, "goal_angle_threshold": gang.astype(float),
+    }
+    ids = frozenset(ep.people[..., 0][ep.people_mask].tolist())
+    return Steps(kept, n_raw, t, np.stack([rx, ry, ra], axis=1), values, hm.sum(axis=1), ids, tuple(flags))
