@@ -110,5 +110,6 @@ def load_table(path: str | os.PathLike[str]) -> ContextTable:
 def parse_values(values: Sequence[float | str]) -> tuple[float, ...]:
     """Explicit `--context-values`: exactly 10 numbers in 0..100."""
     if len(values) != len(CONTEXT_VARIABLES):
-        raise ContextTableError(f"context values: expected 10 numbers ({', '.join(CONTEXT_VARIABLES)}), got {len(values)}")
+        names = ", ".join(CONTEXT_VARIABLES)
+        raise ContextTableError(f"context values: expected 10 numbers ({names}), got {len(values)}")
     return _values("<explicit>", dict(zip(CONTEXT_VARIABLES, values, strict=True)), "context values")

@@ -240,7 +240,9 @@ def summarise(issues: list[Issue]) -> list[Issue]:
     return errors + warnings
 
 
-def read_trajectory(source: PathLike | dict[str, Any], *, on_warning: Callable[[Issue], None] | None = None) -> Trajectory:
+def read_trajectory(
+    source: PathLike | dict[str, Any], *, on_warning: Callable[[Issue], None] | None = None
+) -> Trajectory:
     """Read a trajectory file (or decoded dict) tolerantly; raise `TrajectoryError` naming every problem."""
     name = "<dict>" if isinstance(source, dict) else os.fspath(source)
     raw = source if isinstance(source, dict) else load_json(source)
