@@ -41,5 +41,21 @@ class ContextTableError(ContextError):
     """A context table file is malformed (bad header, duplicate key, value out of range...)."""
 
 
+class LLMConfigError(ContextError):
+    """The LLM quantiser lacks a base URL or model name, or the base URL is not http(s)."""
+
+
+class LLMQuantisationError(ContextError):
+    """An LLM gave no acceptable answer (a bare integer 0–100) for one variable of one context."""
+
+    def __init__(self, context: str, variable: str, attempts: int, last: str) -> None:
+        self.context = context
+        self.variable = variable
+        self.attempts = attempts
+        self.last = last
+        super().__init__(f"LLM quantisation of context {context!r} failed for variable {variable!r} "
+                         f"after {attempts} attempt(s); last {last}")
+
+
 class RatingsError(SocnavError):
     """A rater file cannot be parsed."""

@@ -13,10 +13,10 @@ import traceback
 from collections.abc import Sequence
 
 from socnav_stream import __version__
-from socnav_stream.cli import _core
+from socnav_stream.cli import _core, _model
 from socnav_stream.errors import SocnavError
 
-_GROUPS = (_core,)
+_GROUPS = (_core, _model)
 
 
 def build_parser() -> argparse.ArgumentParser:

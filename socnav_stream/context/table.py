@@ -113,3 +113,12 @@ def parse_values(values: Sequence[float | str]) -> tuple[float, ...]:
         names = ", ".join(CONTEXT_VARIABLES)
         raise ContextTableError(f"context values: expected 10 numbers ({names}), got {len(values)}")
     return _values("<explicit>", dict(zip(CONTEXT_VARIABLES, values, strict=True)), "context values")
+
+
+DEMO_TABLE_PATH = Path(__file__).resolve().parent.parent / "data" / "contexts.csv"
+
+
+def demo_table() -> ContextTable:
+    """The small table shipped with the package: values set by hand for the simulator and demo, NOT the
+    LLM quantisation the published SN26 model was trained with (pass that table explicitly)."""
+    return load_table(DEMO_TABLE_PATH)

@@ -1,0 +1,167 @@
+"""Model commands: score (runtime, no torch), and train / export-onnx / import-checkpoint (train extra)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from socnav_stream.cli._core import add_context_args
+from socnav_stream.errors import SocnavError
+
+
+def _require_train_extra() -> None:
+    try:
+        import onnx  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise SocnavError(f"this command needs the train extra ({exc.name} is missing): "
+                          "pip install 'socnav-stream[train]'") from None
+
+
+# ---------------------------------------------------------------- score
+
+def make_scorer(args: argparse.Namespace) -> Any:
+    from socnav_stream.context.table import demo_table, load_table
+    from socnav_stream.sn26 import Scorer
+
+    quantiser = None
+    if getattr(args, "llm_model", None) or getattr(args, "llm_base_url", None):
+        from socnav_stream.context.llm import LLMQuantiser
+
+        quantiser = LLMQuantiser(base_url=args.llm_base_url, model=args.llm_model)
+    if args.context_table:
+        table = load_table(args.context_table)
+    elif args.model is None:
+        table = demo_table()  # the bundled model was trained with the bundled table
+    else:
+        table = None
+    return Scorer(args.model, threads=args.threads, context_table=table, quantiser=quantiser)
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from socnav_stream.spec.reading import read_trajectory
+
+    scorer = make_scorer(args)
+    info = scorer.info
+    context: Any = args.context_values if args.context_values is not None else args.context
+    items, names, failures = [], [], []
+    for path in args.files:
+        try:
+            items.append((read_trajectory(path), context))
+            names.append(path)
+        except SocnavError as exc:
+            failures.append((path, str(exc)))
+    results = scorer.score_many(items, names=names)
+    if not info.human_aligned:
+        print(f"socnav: note: model {info.model_id} was trained on {info.training_data}; "
+              "its scores are not a human-aligned metric", file=sys.stderr)
+    if args.json:
+        for r in results:
+            print(json.dumps(r.as_dict()))
+        for path, msg in failures:
+            print(json.dumps({"name": path, "score": None, "model_id": info.model_id, "error": msg}))
+    else:
+        width = max([len(n) for n in names] + [len(p) for p, _ in failures] + [4])
+        print(f"{'file':<{width}}  {'steps':>5}  {'SN26':>6}  context")
+        for r in results:
+            val = f"{r.value:6.3f}" if r.value is not None else "     -"
+            ctx = r.context.source if r.context else "-"
+            print(f"{r.name:<{width}}  {r.steps:>5}  {val}  {ctx}" + (f"  error: {r.error}" if r.error else ""))
+        for path, msg in failures:
+            print(f"{path:<{width}}  {'-':>5}  {'-':>6}  error: {msg}")
+        print(f"model: {info.model_id} ({info.flavour}, {info.feature_mode} features; trained on {info.training_data})")
+    bad = len(failures) + sum(1 for r in results if r.error)
+    for r in results:
+        if r.error:
+            print(f"socnav: error: {r.name}: {r.error}", file=sys.stderr)
+    for _path, msg in failures:
+        print(f"socnav: error: {msg}", file=sys.stderr)
+    return 1 if bad else 0
+
+
+# ---------------------------------------------------------------- export / import
+
+def _export(args: argparse.Namespace, default_training: str, source: str) -> int:
+    _require_train_extra()
+    from socnav_stream.sn26.metadata import ModelInfo
+    from socnav_stream.training.checkpoint import build_module, load_checkpoint
+    from socnav_stream.training.onnx_export import export
+
+    ckpt = load_checkpoint(args.checkpoint, activation=getattr(args, "activation", None))
+    for note in ckpt.notes:
+        print(f"socnav: note: {note}", file=sys.stderr)
+    module = build_module(ckpt)
+    training_data = args.training_data or str(ckpt.extra.get("socnav_training_data", default_training))
+    mode = args.feature_mode or str(ckpt.extra.get("socnav_feature_mode", "reference"))
+    info = ModelInfo(frame_threshold=ckpt.frame_threshold, feature_mode=mode, training_data=training_data,
+                     source=f"{source} {Path(args.checkpoint).name}", architecture=ckpt.arch.as_dict())
+    mid, report = export(ckpt.state, ckpt.arch, info, args.out, module)
+    worst = max(report.values())
+    print(f"{args.out}: {mid} (verified against torch: max |Δ| {worst:.2g} over {', '.join(report)})")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    return _export(args, "unspecified", "exported from")
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    return _export(args, "unknown (imported checkpoint; state it with --training-data)", "imported from")
+
+
+# ---------------------------------------------------------------- train
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _require_train_extra()
+    from socnav_stream.training.config import TrainConfig
+    from socnav_stream.training.train import train
+
+    cfg = TrainConfig.load(args.config, max_epochs=args.epochs, seed=args.seed, training_data=args.training_data,
+                           context_table=args.context_table)
+    result = train(Path(args.data), Path(args.out), cfg, Path(args.split_dir) if args.split_dir else None,
+                   quiet=args.quiet)
+    test = f", test MSE {result.test_loss:.4f}" if result.test_loss is not None else ""
+    print(f"{result.run_dir}: best epoch {result.best_epoch} of {result.epochs}, "
+          f"val MSE {result.best_val_loss:.4f}{test}; checkpoint {result.checkpoint}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("score", help="SN26 scores of trajectory files (onnxruntime; bundled model by default)")
+    p.add_argument("files", nargs="+", metavar="FILE")
+    p.add_argument("--model", help="SN26 ONNX model (default: the bundled demo model)")
+    add_context_args(p)
+    p.add_argument("--llm-base-url", help="OpenAI-compatible endpoint for contexts missing from the table")
+    p.add_argument("--llm-model", help="model name for --llm-base-url (API key from SOCNAV_LLM_API_KEY)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (1)")
+    p.add_argument("--json", action="store_true", help="one JSON object per file")
+    p.set_defaults(run=cmd_score)
+
+    for name, fn, helptext in (
+        ("export-onnx", cmd_export, "export a socnav training checkpoint to a verified ONNX model"),
+        ("import-checkpoint", cmd_import, "convert a reference SN26 checkpoint (.pytorch) to a verified ONNX model"),
+    ):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("checkpoint", metavar="CHECKPOINT")
+        p.add_argument("--out", required=True, metavar="MODEL.onnx")
+        p.add_argument("--training-data", help="what the model was trained on (shown with every score)")
+        p.add_argument("--feature-mode", choices=("reference", "clean"), help="feature mode it was trained with")
+        if name == "import-checkpoint":
+            p.add_argument("--activation", choices=("sigmoid", "tanh", "linear"),
+                           help="output activation when the checkpoint does not say (bare state_dict)")
+        p.set_defaults(run=fn)
+
+    p = sub.add_parser("train", help="train an SN26-GRU (needs the train extra)")
+    p.add_argument("--data", required=True, help="labelled dataset directory (data root for split files)")
+    p.add_argument("--split-dir", help="directory with train_set.txt / val_set.txt / test_set.txt")
+    p.add_argument("--out", required=True, metavar="RUN_DIR")
+    p.add_argument("--config", help="TOML or YAML file overriding the paper's defaults")
+    p.add_argument("--epochs", type=int, help="maximum epochs (overrides the config)")
+    p.add_argument("--seed", type=int, help="seed (overrides the config)")
+    p.add_argument("--context-table", help="context table (default: the bundled demo table)")
+    p.add_argument("--training-data", help="description of the labels, carried into the exported model")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=cmd_train)
