@@ -6,11 +6,10 @@ k·π/32 (GEOS builds them clockwise from angle 0). Their distances are up to ~0
 exact disc distance, which is visible at the 1e-5 level after normalisation, so reference mode
 reproduces the 64-gon here, without shapely, in O(1) edges per pair:
 
-* the closest point of a convex set B to the polygon centre c tells where to look: if it lies inside the
-  polygon the two overlap; otherwise all of B lies beyond the supporting line through it, and only the
-  polygon edges within π/64 of that direction can be nearest (points farther round are at less than the
-  apothem along that direction). We test the sector edge and two neighbours on each side.
-* the remaining distance is a min over a handful of segment–segment distances.
+* a point's nearest polygon edge is the edge of the angular sector it lies in (mirror symmetry);
+* a segment is nearest either at an endpoint or where the polygon's furthest-reaching vertex towards
+  its line projects onto it, so it needs two vertices and two endpoint distances;
+* two aligned regular 64-gons are as far apart as one centre from the other's 64-gon of summed radius.
 
 Clean mode uses exact discs instead (`max(0, d - r)`).
 """
@@ -28,7 +27,6 @@ _GEOS_I = (N_VERTS - np.arange(N_VERTS)) % N_VERTS
 _UX = np.cos(-1.0 * _GEOS_I * _SECTOR)
 _UY = np.sin(-1.0 * _GEOS_I * _SECTOR)
 _COS_HALF = np.cos(_SECTOR / 2.0)  # apothem / circumradius
-_OFFSETS = np.arange(-2, 3)
 
 
 def _point_segment(px, py, ax, ay, bx, by):
@@ -42,18 +40,23 @@ def _point_segment(px, py, ax, ay, bx, by):
     return np.hypot(px - qx, py - qy), qx, qy
 
 
+def _cross(ax, ay, bx, by, px, py):
+    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+
+
+def _proper_crossing(ax, ay, bx, by, cx, cy, dx, dy):
+    """Segments ab and cd cross at an interior point (touching gives distance 0 elsewhere anyway)."""
+    return ((_cross(ax, ay, bx, by, cx, cy) * _cross(ax, ay, bx, by, dx, dy) < 0)
+            & (_cross(cx, cy, dx, dy, ax, ay) * _cross(cx, cy, dx, dy, bx, by) < 0))
+
+
 def segment_segment(ax, ay, bx, by, cx, cy, dx, dy):
     """Distance between segments ab and cd (0 when they cross)."""
-    o1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-    o2 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
-    o3 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
-    o4 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
-    crossing = (o1 * o2 < 0) & (o3 * o4 < 0)
     d = np.minimum(
         np.minimum(_point_segment(cx, cy, ax, ay, bx, by)[0], _point_segment(dx, dy, ax, ay, bx, by)[0]),
         np.minimum(_point_segment(ax, ay, cx, cy, dx, dy)[0], _point_segment(bx, by, cx, cy, dx, dy)[0]),
     )
-    return np.where(crossing, 0.0, d)
+    return np.where(_proper_crossing(ax, ay, bx, by, cx, cy, dx, dy), 0.0, d)
 
 
 def _sector(dx, dy):
@@ -61,59 +64,107 @@ def _sector(dx, dy):
     return np.floor(ang / _SECTOR).astype(np.int64) % N_VERTS
 
 
-def _edges(cx, cy, r, k):
-    """Endpoints of polygon edge k (vertex k to k+1) of the 64-gon of radius r about c."""
-    k0 = k % N_VERTS
-    k1 = (k + 1) % N_VERTS
-    return cx + r * _UX[k0], cy + r * _UY[k0], cx + r * _UX[k1], cy + r * _UY[k1]
-
-
-def _candidate_edges(cx, cy, r, tx, ty):
-    """The 5 edges around the direction c -> t, on a new trailing axis."""
-    k = _sector(tx - cx, ty - cy)[..., None] + _OFFSETS
-    c = (cx[..., None], cy[..., None], r[..., None])
-    return _edges(*c, k)
+def _vertex(cx, cy, r, k):
+    k = k % N_VERTS
+    return cx + r * _UX[k], cy + r * _UY[k]
 
 
 def inside_polygon(px, py, cx, cy, r):
     """Point in the 64-gon (boundary counts as inside)."""
-    ax, ay, bx, by = _edges(cx, cy, r, _sector(px - cx, py - cy))
-    cross = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-    return (cross >= 0) | (np.hypot(px - cx, py - cy) <= r * _COS_HALF)
+    k = _sector(px - cx, py - cy)
+    ax, ay = _vertex(cx, cy, r, k)
+    bx, by = _vertex(cx, cy, r, k + 1)
+    return (_cross(ax, ay, bx, by, px, py) >= 0) | (np.hypot(px - cx, py - cy) <= r * _COS_HALF)
+
+
+def point_polygon_distance(px, py, cx, cy, r):
+    """Distance from p to the filled 64-gon. By the polygon's mirror symmetry about the ray through
+    each vertex, the nearest boundary point lies on the edge of the sector that contains p."""
+    k = _sector(px - cx, py - cy)
+    ax, ay = _vertex(cx, cy, r, k)
+    bx, by = _vertex(cx, cy, r, k + 1)
+    d = _point_segment(px, py, ax, ay, bx, by)[0]
+    return np.where(_cross(ax, ay, bx, by, px, py) >= 0, 0.0, d)
 
 
 def closest_on_polygon(px, py, cx, cy, r):
     """Closest point of the filled 64-gon to p (p itself when inside)."""
-    px, py, cx, cy, r = np.broadcast_arrays(px, py, cx, cy, r)
-    ax, ay, bx, by = _candidate_edges(cx, cy, r, px, py)
-    d, qx, qy = _point_segment(px[..., None], py[..., None], ax, ay, bx, by)
-    best = np.argmin(d, axis=-1)[..., None]
-    qx = np.take_along_axis(qx, best, -1)[..., 0]
-    qy = np.take_along_axis(qy, best, -1)[..., 0]
-    inside = inside_polygon(px, py, cx, cy, r)
+    k = _sector(px - cx, py - cy)
+    ax, ay = _vertex(cx, cy, r, k)
+    bx, by = _vertex(cx, cy, r, k + 1)
+    _, qx, qy = _point_segment(px, py, ax, ay, bx, by)
+    inside = _cross(ax, ay, bx, by, px, py) >= 0
     return np.where(inside, px, qx), np.where(inside, py, qy)
 
 
-def point_polygon_distance(px, py, cx, cy, r):
-    qx, qy = closest_on_polygon(px, py, cx, cy, r)
-    return np.hypot(px - qx, py - qy)
-
-
-def _poly_vs_edges(cx, cy, r, qx, qy, ex):
-    """min distance between the polygon edges near direction c->q and the given edges ex (…, m, 4)."""
-    pax, pay, pbx, pby = (a[..., :, None] for a in _candidate_edges(cx, cy, r, qx, qy))
-    sax, say, sbx, sby = (e[..., None, :] for e in ex)
-    d = segment_segment(pax, pay, pbx, pby, sax, say, sbx, sby)
-    return d.min(axis=(-2, -1))
-
-
 def segment_polygon_distance(ax, ay, bx, by, cx, cy, r):
-    """Distance from segments ab to the 64-gon (reference wall distance, before rounding)."""
+    """Distance from segments ab to the 64-gon (the reference wall distance, before rounding).
+
+    If the polygon vertex that reaches furthest towards the segment's line projects inside the segment,
+    the distance is the line distance minus that reach (0 when the line cuts the polygon there);
+    otherwise the nearest point is at an endpoint. The two vertices closest to the normal direction
+    are both tried, which covers lines parallel to an edge.
+    """
     ax, ay, bx, by, cx, cy, r = np.broadcast_arrays(ax, ay, bx, by, cx, cy, r)
-    _, qx, qy = _point_segment(cx, cy, ax, ay, bx, by)
-    edges = (ax[..., None], ay[..., None], bx[..., None], by[..., None])
-    d = _poly_vs_edges(cx, cy, r, qx, qy, edges)
-    return np.where(inside_polygon(qx, qy, cx, cy, r), 0.0, d)
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    length = np.sqrt(ee)
+    safe = np.where(length > 0, length, 1.0)
+    side = _cross(ax, ay, bx, by, cx, cy) / safe  # signed distance of c from the line (left > 0)
+    # unit normal pointing from c towards the line
+    nx = np.where(side > 0, ey, -ey) / safe
+    ny = np.where(side > 0, -ex, ex) / safe
+    ang = np.mod(np.arctan2(ny, nx), 2.0 * np.pi) / _SECTOR
+    k0 = np.floor(ang).astype(np.int64)
+    line = np.abs(side)
+    best = np.full(line.shape, np.inf)
+    for k in (k0, k0 + 1):
+        vx, vy = _vertex(cx, cy, r, k)
+        reach = (vx - cx) * nx + (vy - cy) * ny
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = ((vx - ax) * ex + (vy - ay) * ey) / ee
+        ok = (length > 0) & (u >= 0.0) & (u <= 1.0)
+        best = np.where(ok, np.minimum(best, np.maximum(0.0, line - reach)), best)
+    ends = np.minimum(point_polygon_distance(ax, ay, cx, cy, r), point_polygon_distance(bx, by, cx, cy, r))
+    return np.minimum(best, ends)
+
+
+def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(T, W) distances from static walls to the robot 64-gon at T poses; same rule as
+    `segment_polygon_distance`, with everything that depends only on the wall computed once."""
+    ax, ay, bx, by = (walls[:, i][None, :] for i in range(4))
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    length = np.sqrt(ee)
+    safe = np.where(length > 0, length, 1.0)
+    safe_ee = np.where(ee > 0, ee, 1.0)
+    cxe, cye, re = cx[:, None], cy[:, None], r[:, None]
+    side = ((bx - ax) * (cye - ay) - (by - ay) * (cxe - ax)) / safe
+    line = np.abs(side)
+    uc = ((cxe - ax) * ex + (cye - ay) * ey) / safe_ee
+    best = np.full(line.shape, np.inf)
+    exact = np.zeros(line.shape, dtype=bool)  # the furthest-reaching vertex projects inside the wall
+    left = side > 0
+    for sign, on_side in ((1.0, left), (-1.0, ~left)):
+        nx, ny = sign * ey / safe, -sign * ex / safe  # unit normal from c towards the line on that side
+        k0 = np.floor(np.mod(np.arctan2(ny, nx), 2.0 * np.pi) / _SECTOR).astype(np.int64)
+        ks = (k0 % N_VERTS, (k0 + 1) % N_VERTS)
+        reaches = [_UX[k] * nx + _UY[k] * ny for k in ks]  # per wall, unit radius
+        top = np.where(reaches[0] >= reaches[1], 0, 1)
+        for j, k in enumerate(ks):
+            along = (_UX[k] * ex + _UY[k] * ey) / safe_ee
+            u = uc + re * along
+            ok = on_side & (length > 0) & (u >= 0.0) & (u <= 1.0)
+            best = np.where(ok, np.minimum(best, np.maximum(0.0, line - re * reaches[j])), best)
+            exact |= ok & (top == j)
+    need = ~exact
+    if need.any():
+        t_idx, w_idx = np.nonzero(need)
+        w = walls[w_idx]
+        ends = np.minimum(point_polygon_distance(w[:, 0], w[:, 1], cx[t_idx], cy[t_idx], r[t_idx]),
+                          point_polygon_distance(w[:, 2], w[:, 3], cx[t_idx], cy[t_idx], r[t_idx]))
+        best[t_idx, w_idx] = np.minimum(best[t_idx, w_idx], ends)
+    return best
 
 
 def rectangle_corners(ox, oy, angle, length, width):
@@ -134,26 +185,59 @@ def _closest_on_rectangle(px, py, ox, oy, angle, length, width):
     return ox + lx * c - ly * s, oy + lx * s + ly * c
 
 
+def _inside_rectangle(px, py, ox, oy, angle, length, width):
+    c, s = np.cos(angle), np.sin(angle)
+    dx, dy = px - ox, py - oy
+    return (np.abs(dx * c + dy * s) <= length / 2.0) & (np.abs(-dx * s + dy * c) <= width / 2.0)
+
+
 def rectangle_polygon_distance(ox, oy, angle, length, width, cx, cy, r):
-    """Distance from rotated rectangles to the 64-gon."""
+    """Distance from rotated rectangles to the 64-gon.
+
+    Only the rectangle edges whose outer side holds the centre can be nearest (one edge, or two at a
+    corner); each is measured like a wall, with its normal known from the rectangle's angle, and the
+    corners are measured only where no polygon vertex projects inside an edge.
+    """
     ox, oy, angle, length, width, cx, cy, r = np.broadcast_arrays(ox, oy, angle, length, width, cx, cy, r)
-    qx, qy = _closest_on_rectangle(cx, cy, ox, oy, angle, length, width)
-    kx, ky = rectangle_corners(ox, oy, angle, length, width)
-    edges = (kx, ky, np.roll(kx, -1, axis=-1), np.roll(ky, -1, axis=-1))
-    d = _poly_vs_edges(cx, cy, r, qx, qy, edges)
-    return np.where(inside_polygon(qx, qy, cx, cy, r), 0.0, d)
+    co, so = np.cos(angle), np.sin(angle)
+    dx, dy = cx - ox, cy - oy
+    lx, ly = dx * co + dy * so, -dx * so + dy * co
+    hl, hw = length / 2.0, width / 2.0
+    best = np.full(lx.shape, np.inf)
+    exact = np.zeros(lx.shape, dtype=bool)
+    outside = (np.abs(lx) > hl) | (np.abs(ly) > hw)
+    # (local coordinate of c across the edge, along the edge, half-extent across, half-extent along,
+    #  world direction of the local axis across the edge, world direction along it)
+    axes = ((lx, ly, hl, hw, (co, so), (-so, co)), (ly, lx, hw, hl, (-so, co), (co, so)))
+    for across, along, h_across, h_along, (ax_x, ax_y), (al_x, al_y) in axes:
+        cand = np.abs(across) > h_across
+        sgn = np.where(across >= 0, 1.0, -1.0)
+        gap = np.abs(across) - h_across
+        nx, ny = -sgn * ax_x, -sgn * ax_y  # from c towards the edge
+        k0 = np.floor(np.mod(np.arctan2(ny, nx), 2.0 * np.pi) / _SECTOR).astype(np.int64)
+        ks = (k0 % N_VERTS, (k0 + 1) % N_VERTS)
+        reaches = [_UX[k] * nx + _UY[k] * ny for k in ks]
+        top = reaches[0] >= reaches[1]
+        for j, k in enumerate(ks):
+            pos = along + r * (_UX[k] * al_x + _UY[k] * al_y)
+            ok = cand & (np.abs(pos) <= h_along)
+            best = np.where(ok, np.minimum(best, np.maximum(0.0, gap - r * reaches[j])), best)
+            exact |= ok & (top if j == 0 else ~top)
+    need = outside & ~exact
+    if need.any():
+        kx, ky = rectangle_corners(ox[need], oy[need], angle[need], length[need], width[need])
+        corners = point_polygon_distance(kx, ky, cx[need][:, None], cy[need][:, None], r[need][:, None])
+        best[need] = np.minimum(best[need], corners.min(axis=-1))
+    return np.where(outside, best, 0.0)
 
 
 def polygon_polygon_distance(c1x, c1y, r1, c2x, c2y, r2):
-    """Distance between two 64-gons (robot disc vs circular object)."""
-    c1x, c1y, r1, c2x, c2y, r2 = np.broadcast_arrays(c1x, c1y, r1, c2x, c2y, r2)
-    q1x, q1y = closest_on_polygon(c1x, c1y, c2x, c2y, r2)  # point of P2 nearest to c1
-    q2x, q2y = closest_on_polygon(c2x, c2y, c1x, c1y, r1)  # point of P1 nearest to c2
-    ax, ay, bx, by = (a[..., :, None] for a in _candidate_edges(c1x, c1y, r1, q1x, q1y))
-    cx, cy, dx, dy = (a[..., None, :] for a in _candidate_edges(c2x, c2y, r2, q2x, q2y))
-    d = segment_segment(ax, ay, bx, by, cx, cy, dx, dy).min(axis=(-2, -1))
-    overlap = inside_polygon(q1x, q1y, c1x, c1y, r1) | inside_polygon(q2x, q2y, c2x, c2y, r2)
-    return np.where(overlap, 0.0, d)
+    """Distance between two 64-gons of the same orientation (robot disc vs circular object).
+
+    Their Minkowski difference is again a regular 64-gon with vertices at k·π/32, of radius r1 + r2,
+    so the distance is that of one centre to the other's polygon of the summed radius.
+    """
+    return point_polygon_distance(c2x, c2y, c1x, c1y, r1 + r2)
 
 
 # ----- exact discs (clean mode) -----

@@ -122,6 +122,35 @@ def _ttc(cx, cy, vx, vy, radius):
     return ttc, fear, panic
 
 
+def _match_previous(H, hm, Hp, hpm):
+    """For each person slot, the position of the FIRST entry with the same id in the previous kept frame.
+
+    Most consecutive frames list the same people in the same order, which is checked first; only the
+    other steps pay for the all-pairs id comparison.
+    """
+    T, P = hm.shape
+    found = np.zeros((T, P), dtype=bool)
+    px, py = np.zeros((T, P)), np.zeros((T, P))
+    if P == 0:
+        return found, px, py
+    ids, prev_ids = H[..., 0], Hp[..., 0]
+    same_slot = np.all((ids == prev_ids) & (hm == hpm), axis=1)
+    if P > 1:  # a duplicate id within a frame must match its first occurrence, not its own slot
+        sorted_ids = np.sort(np.where(hpm, prev_ids, np.nan), axis=1)
+        same_slot &= ~np.any(sorted_ids[:, 1:] == sorted_ids[:, :-1], axis=1)
+    fast = np.flatnonzero(same_slot)
+    found[fast] = hpm[fast]
+    px[fast], py[fast] = Hp[fast, :, 1], Hp[fast, :, 2]
+    slow = np.flatnonzero(~same_slot)
+    if len(slow):
+        same = (ids[slow][:, :, None] == prev_ids[slow][:, None, :]) & hpm[slow][:, None, :]
+        first = same.argmax(axis=-1)
+        found[slow] = same.any(axis=-1)
+        px[slow] = np.take_along_axis(Hp[slow, :, 1], first, axis=1)
+        py[slow] = np.take_along_axis(Hp[slow, :, 2], first, axis=1)
+    return found, px, py
+
+
 def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: float = FRAME_THRESHOLD) -> Steps:
     if mode not in MODES:
         raise ValueError(f"unknown feature mode {mode!r} (use one of {', '.join(MODES)})")
@@ -181,11 +210,8 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     vry = np.where(moving, (ry - ep.robot[pk, 1]) / safe_dt, 0.0)
     Hp = ep.people[pk]
     hpm = ep.people_mask[pk]
-    same = (H[..., 0][:, :, None] == Hp[..., 0][:, None, :]) & hpm[:, None, :]
-    found = same.any(axis=-1) & moving[:, None]
-    first = same.argmax(axis=-1)
-    px_prev = np.take_along_axis(Hp[..., 1], first, axis=1)
-    py_prev = np.take_along_axis(Hp[..., 2], first, axis=1)
+    found, px_prev, py_prev = _match_previous(H, hm, Hp, hpm)
+    found &= moving[:, None]
     vhx = np.where(found, (hx - px_prev) / safe_dt[:, None], 0.0)
     vhy = np.where(found, (hy - py_prev) / safe_dt[:, None], 0.0)
     ttc, fear, panic = _ttc(hx - rx[:, None], hy - ry[:, None], vrx[:, None] - vhx, vry[:, None] - vhy,
@@ -203,19 +229,27 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     # objects
     O = ep.objects[kept]
     om = ep.objects_mask[kept]
-    if O.shape[1]:
-        cx_, cy_, rr_ = (np.broadcast_to(a[:, None], om.shape) for a in (rx, ry, r_dist))
-        ox, oy, oa, ol, ow, kind = (O[..., i] for i in range(6))
+    dist_obj = np.full(T, inf)
+    if om.any():
+        # flatten the existing (step, object) pairs and measure each shape kind only where it occurs
+        k_idx, o_idx = np.nonzero(om)
+        ox, oy, oa, ol, ow, kind = (O[k_idx, o_idx, i] for i in range(6))
+        cx_, cy_, rr_ = rx[k_idx], ry[k_idx], r_dist[k_idx]
+        d_o = np.empty(len(k_idx))
+        circ = kind == CIRCLE
+        rect = ~circ
         if clean:
-            d_circ = geo.disc_disc_distance(cx_, cy_, rr_, ox, oy, ol / 2.0)
-            d_rect = geo.rectangle_disc_distance(ox, oy, oa, ol, ow, cx_, cy_, rr_)
+            d_o[circ] = geo.disc_disc_distance(cx_[circ], cy_[circ], rr_[circ], ox[circ], oy[circ], ol[circ] / 2.0)
+            d_o[rect] = geo.rectangle_disc_distance(ox[rect], oy[rect], oa[rect], ol[rect], ow[rect],
+                                                    cx_[rect], cy_[rect], rr_[rect])
         else:
-            d_circ = geo.polygon_polygon_distance(cx_, cy_, rr_, ox, oy, ol / 2.0)
-            d_rect = geo.rectangle_polygon_distance(ox, oy, oa, ol, ow, cx_, cy_, rr_)
-        d_o = np.where(kind == CIRCLE, d_circ, d_rect)
-        dist_obj = np.where(om, d_o, inf).min(axis=1, initial=inf)
-    else:
-        dist_obj = np.full(T, inf)
+            if circ.any():
+                d_o[circ] = geo.polygon_polygon_distance(cx_[circ], cy_[circ], rr_[circ], ox[circ], oy[circ],
+                                                         ol[circ] / 2.0)
+            if rect.any():
+                d_o[rect] = geo.rectangle_polygon_distance(ox[rect], oy[rect], oa[rect], ol[rect], ow[rect],
+                                                           cx_[rect], cy_[rect], rr_[rect])
+        np.minimum.at(dist_obj, k_idx, d_o)
 
     # walls
     W = ep.walls
@@ -225,7 +259,7 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
         if clean:
             d_w = geo.segment_disc_distance(*a, cx_, cy_, rr_)
         else:
-            d_w = np.round(geo.segment_polygon_distance(*a, cx_, cy_, rr_), 2)
+            d_w = np.round(geo.walls_polygon_distance(W, rx, ry, r_dist), 2)
         dist_wall = d_w.min(axis=1)
     else:
         dist_wall = np.full(T, inf)
@@ -267,5 +301,5 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
         "episode_end": (np.arange(T) == T - 1).astype(float),
         "goal_pos_threshold": th_p, "goal_angle_threshold": gang.astype(float),
     }
-    ids = frozenset(ep.people[..., 0][ep.people_mask].tolist())
+    ids = frozenset(np.unique(ep.people[..., 0][ep.people_mask]).tolist())
     return Steps(kept, n_raw, t, np.stack([rx, ry, ra], axis=1), values, hm.sum(axis=1), ids, tuple(flags))

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from socnav_stream.errors import RatingsError
 from socnav_stream.spec.issues import from_validation_error
 
-Score = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+Score = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, strict=True)]
 
 
 class AnswerObject(BaseModel):
@@ -30,6 +30,11 @@ class AnswerObject(BaseModel):
     naturalness: Score | None = None
     social_appropriateness: Score | None = None
     overall: Score
+
+
+def _canonical_position(key: str) -> bool:
+    """'0', '17': yes. '00', ' 1', '²', '-1': no (they would alias or crash int())."""
+    return key.isascii() and key.isdigit() and str(int(key)) == key
 
 
 class RaterFile(BaseModel):
@@ -51,11 +56,7 @@ class RaterFile(BaseModel):
 
     def positions(self) -> list[int]:
         """Answered positions, sorted numerically (upstream assumed they were contiguous and sorted)."""
-        out = []
-        for key in self.answers:
-            if key.strip().isdigit():
-                out.append(int(key))
-        return sorted(out)
+        return sorted(int(key) for key in self.answers if _canonical_position(key))
 
     def tuples(self) -> list[RatingTuple]:
         """(trajectory id, context, score) for every answered position that has an id and a context."""

@@ -6,7 +6,6 @@ read as what. Numbers are never changed, so reference-mode features are unaffect
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
@@ -174,6 +173,15 @@ class _Fixer:
             self.warn([*loc, "height"], "read as 'length' (older name)")
 
 
+def _copy_json(v: Any) -> Any:
+    """Copy of a decoded JSON value (dicts and lists only): several times faster than copy.deepcopy."""
+    if isinstance(v, dict):
+        return {k: _copy_json(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_copy_json(x) for x in v]
+    return v
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
@@ -214,14 +222,21 @@ def _sanity(traj: Trajectory) -> list[Issue]:
     return out
 
 
-def parse_trajectory(raw: Any) -> tuple[Trajectory | None, list[Issue]]:
-    """Validate a decoded JSON value. Returns the model (None if invalid) and every issue found."""
+def parse_trajectory(raw: Any, *, copy_input: bool = True) -> tuple[Trajectory | None, list[Issue]]:
+    """Validate a decoded JSON value. Returns the model (None if invalid) and every issue found.
+
+    Variant fixes edit the decoded dict; `copy_input=False` lets callers that own it (a freshly parsed
+    file) skip the copy, which is a large share of the cost on big files."""
     if not isinstance(raw, dict):
         return None, [Issue("error", "(root)", f"expected a JSON object, got {type(raw).__name__}")]
-    raw = copy.deepcopy(raw)
+    if copy_input:
+        try:
+            raw = _copy_json(raw)
+        except RecursionError:
+            return None, [Issue("error", "(root)", "nested too deeply")]
     fixer = _Fixer()
-    fixer.root(raw)
     try:
+        fixer.root(raw)
         traj = Trajectory.model_validate(raw)
     except ValidationError as exc:
         return None, fixer.issues + from_validation_error(exc)
@@ -246,7 +261,7 @@ def read_trajectory(
     """Read a trajectory file (or decoded dict) tolerantly; raise `TrajectoryError` naming every problem."""
     name = "<dict>" if isinstance(source, dict) else os.fspath(source)
     raw = source if isinstance(source, dict) else load_json(source)
-    traj, issues = parse_trajectory(raw)
+    traj, issues = parse_trajectory(raw, copy_input=isinstance(source, dict))
     if traj is None:
         errors = [i for i in issues if i.severity == "error"]
         shown = "; ".join(i.format() for i in errors[:5])

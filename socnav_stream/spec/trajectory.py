@@ -13,7 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 
-Number = Annotated[float, Field(allow_inf_nan=False)]
+Number = Annotated[float, Field(allow_inf_nan=False, strict=True)]  # no "1.5" strings, no booleans
+Count = Annotated[int, Field(strict=True)]
 
 
 def _check_id(value: Any) -> Any:
@@ -99,13 +100,13 @@ class Frame(_Model):
 class Grid(_Model):
     """Occupancy grid; never read by the metric, and `{}` occurs in real files."""
 
-    width: int | None = None
-    height: int | None = None
+    width: Count | None = None
+    height: Count | None = None
     cell_size: Number | None = None
     x_orig: Number | None = None
     y_orig: Number | None = None
     angle_orig: Number | None = None
-    data: list[list[int]] | None = None
+    data: list[list[Count]] | None = None
 
 
 Wall = tuple[Number, Number, Number, Number]
@@ -119,7 +120,7 @@ class Trajectory(_Model):
     grid: Grid | None = None
     metadata: str | None = None
     context_description: str | None = None
-    label: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] | None = None
+    label: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False, strict=True)] | None = None
     area_semantics: str | None = None
 
     def to_json_dict(self) -> dict[str, Any]:

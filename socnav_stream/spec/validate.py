@@ -50,7 +50,7 @@ def validate_file(path: str | os.PathLike[str]) -> FileReport:
         reason = str(exc).removeprefix(f"{name}: ")
         return FileReport(name, "unreadable", [Issue("error", "(file)", reason)])
     try:
-        traj, issues = parse_trajectory(raw)
+        traj, issues = parse_trajectory(raw, copy_input=False)
     except RecursionError:
         return FileReport(name, "unreadable", [Issue("error", "(file)", "nested too deeply")])
     return FileReport(name, "valid" if traj is not None else "invalid", summarise(issues), traj)
