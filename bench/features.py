@@ -259,27 +259,33 @@ def main() -> int:
 
         t_parse, _ = median_time(lambda ep=ep: read_trajectory(ep), 2.0, 5, 200)
         t_vec, n_vec = median_time(lambda traj=traj: compute_features(traj, CONTEXT, "reference"), 3.0, 10, 500)
+        ea = episode_arrays(traj)
+        t_arr, _ = median_time(lambda traj=traj: episode_arrays(traj), 2.0, 10, 500)
+        t_feat, _ = median_time(lambda ea=ea: feature_matrix(compute_steps(ea, "reference"), CONTEXT), 3.0, 10, 500)
         t_loop, n_loop = median_time(lambda ep=ep: loop_features(ep, CONTEXT), 4.0, 3, 100)
         t_gru, n_gru = median_time(lambda x=x: sess.run(None, {"x": x}), 3.0, 10, 500)
         rows.append((name, len(ep["sequence"]), vec.shape[0], t_vec, t_loop, t_gru, t_parse, diff, score,
-                     (n_vec, n_loop, n_gru)))
+                     (n_vec, n_loop, n_gru), t_arr, t_feat))
 
     print()
     print("reference-mode features (vectorised numpy) vs per-frame loop vs SN26-GRU (onnxruntime, 1 thread, batch 1)")
     print(f"median ms after 1 warm-up; loop == vectorised asserted to <= {TOLERANCE:g} before timing")
     print()
-    header = ("| episode | raw frames | kept steps | features vectorised (ms) | features loop (ms) | loop/vec "
-              "| GRU (ms) | features/GRU | read_trajectory (ms) | max abs diff | repeats vec/loop/GRU |")
+    header = ("| episode | raw frames | kept steps | features vectorised (ms) | = arrays (ms) | + features from "
+              "arrays (ms) | features loop (ms) | loop/vec | GRU (ms) | features/GRU | from arrays/GRU "
+              "| read_trajectory (ms) | max abs diff | repeats vec/loop/GRU |")
     print(header)
     print("|" + "|".join("---" for _ in range(header.count("|") - 1)) + "|")
-    for name, n_raw, n_kept, t_vec, t_loop, t_gru, t_parse, diff, _score, reps in rows:
-        print(f"| {name} | {n_raw} | {n_kept} | {t_vec * 1e3:.2f} | {t_loop * 1e3:.1f} | {t_loop / t_vec:.1f}x "
-              f"| {t_gru * 1e3:.2f} | {100 * t_vec / t_gru:.1f} % | {t_parse * 1e3:.2f} | {diff:.1e} "
-              f"| {'/'.join(map(str, reps))} |")
+    for name, n_raw, n_kept, t_vec, t_loop, t_gru, t_parse, diff, _score, reps, t_arr, t_feat in rows:
+        print(f"| {name} | {n_raw} | {n_kept} | {t_vec * 1e3:.2f} | {t_arr * 1e3:.2f} | {t_feat * 1e3:.2f} "
+              f"| {t_loop * 1e3:.1f} | {t_loop / t_vec:.1f}x "
+              f"| {t_gru * 1e3:.2f} | {100 * t_vec / t_gru:.1f} % | {100 * t_feat / t_gru:.1f} % "
+              f"| {t_parse * 1e3:.2f} | {diff:.1e} | {'/'.join(map(str, reps))} |")
     print()
-    worst = max(100 * r[3] / r[5] for r in rows)
-    verdict = "meets" if worst <= TARGET_PERCENT else "does NOT meet"
-    print(f"features/GRU worst case {worst:.1f} %: {verdict} the <= {TARGET_PERCENT:g} % target")
+    for label, col in (("features (from a parsed Trajectory)", 3), ("features from EpisodeArrays", 11)):
+        worst = max(100 * r[col] / r[5] for r in rows)
+        verdict = "meets" if worst <= TARGET_PERCENT else "does NOT meet"
+        print(f"{label} / GRU worst case {worst:.1f} %: {verdict} the <= {TARGET_PERCENT:g} % target")
     if args.profile:
         print()
         profile()

@@ -39,34 +39,53 @@ class EpisodeArrays:
 
 
 def episode_arrays(traj: Trajectory) -> EpisodeArrays:
+    """One pass over the frames into flat Python lists, then a few bulk numpy conversions: per-frame
+    numpy assignments would cost more than all the feature arithmetic."""
     seq = traj.sequence
     n = len(seq)
-    p = max((len(f.people) for f in seq), default=0)
-    o = max((len(f.objects) for f in seq), default=0)
-    t = np.empty(n)
-    robot = np.empty((n, 5))
-    goal = np.empty((n, 5))
-    people = np.zeros((n, p, 4))
-    people_mask = np.zeros((n, p), dtype=bool)
-    objects = np.zeros((n, o, 6))
-    objects_mask = np.zeros((n, o), dtype=bool)
+    t, robot, goal = [], [], []
+    people_rows: list[float] = []  # flat: id, x, y, angle per person
+    object_rows: list[float] = []
+    n_people, n_objects = [], []
     for i, f in enumerate(seq):
-        r, g = f.robot, f.goal
-        t[i] = f.timestamp
-        robot[i] = (r.x, r.y, r.angle, r.shape.length, r.shape.width)
+        r, g, sh = f.robot, f.goal, f.robot.shape
+        t.append(f.timestamp)
+        robot.append((r.x, r.y, r.angle, sh.length, sh.width))
         if g.pos_threshold is None or g.angle_threshold is None:
             raise EpisodeRejected(f"sequence[{i}].goal: pos_threshold and angle_threshold are required for scoring")
-        goal[i] = (g.x, g.y, g.angle, g.pos_threshold, g.angle_threshold)
-        if f.people:
-            people[i, : len(f.people)] = [(h.id, h.x, h.y, h.angle) for h in f.people]
-            people_mask[i, : len(f.people)] = True
-        for j, ob in enumerate(f.objects):
+        goal.append((g.x, g.y, g.angle, g.pos_threshold, g.angle_threshold))
+        ps = f.people
+        n_people.append(len(ps))
+        for h in ps:
+            people_rows += (h.id, h.x, h.y, h.angle)
+        obs = f.objects
+        n_objects.append(len(obs))
+        for j, ob in enumerate(obs):
             kind = ob.shape.type
             if kind == "polygon":
                 raise EpisodeRejected(f"sequence[{i}].objects[{j}].shape.type: polygon shapes cannot be scored")
-            objects[i, j] = (ob.x, ob.y, ob.angle, ob.shape.length, ob.shape.width,
-                             CIRCLE if kind == "circle" else RECTANGLE)
-            objects_mask[i, j] = True
+            object_rows += (ob.x, ob.y, ob.angle, ob.shape.length, ob.shape.width,
+                            CIRCLE if kind == "circle" else RECTANGLE)
+    people, people_mask = _scatter(people_rows, n_people, 4)
+    objects, objects_mask = _scatter(object_rows, n_objects, 6)
     walls = np.asarray(traj.walls, dtype=float).reshape(-1, 4)
     circle = bool(seq) and seq[0].robot.shape.type == "circle"
-    return EpisodeArrays(t, robot, goal, people, people_mask, objects, objects_mask, walls, circle)
+    return EpisodeArrays(np.asarray(t, dtype=float).reshape(n), np.asarray(robot, dtype=float).reshape(n, 5),
+                         np.asarray(goal, dtype=float).reshape(n, 5), people, people_mask, objects, objects_mask,
+                         walls, circle)
+
+
+def _scatter(flat: list[float], counts: list[int], width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat per-entity values + per-frame counts -> (N, max count, width) padded array and its mask."""
+    n = len(counts)
+    c = np.asarray(counts, dtype=np.int64)
+    m = int(c.max()) if n else 0
+    out = np.zeros((n, m, width))
+    mask = np.zeros((n, m), dtype=bool)
+    if flat:
+        rows = np.fromiter(flat, dtype=float, count=len(flat)).reshape(-1, width)
+        frame = np.repeat(np.arange(n), c)
+        slot = np.arange(len(rows)) - np.repeat(np.cumsum(c) - c, c)
+        out[frame, slot] = rows
+        mask[frame, slot] = True
+    return out, mask

@@ -144,6 +144,7 @@ def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r:
     uc = ((cxe - ax) * ex + (cye - ay) * ey) / safe_ee
     best = np.full(line.shape, np.inf)
     exact = np.zeros(line.shape, dtype=bool)  # the furthest-reaching vertex projects inside the wall
+    u_top = np.zeros(line.shape)  # where that vertex projects, along the wall
     left = side > 0
     for sign, on_side in ((1.0, left), (-1.0, ~left)):
         nx, ny = sign * ey / safe, -sign * ex / safe  # unit normal from c towards the line on that side
@@ -156,13 +157,18 @@ def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r:
             u = uc + re * along
             ok = on_side & (length > 0) & (u >= 0.0) & (u <= 1.0)
             best = np.where(ok, np.minimum(best, np.maximum(0.0, line - re * reaches[j])), best)
-            exact |= ok & (top == j)
+            is_top = on_side & (top == j)
+            exact |= ok & is_top
+            u_top = np.where(is_top, u, u_top)
     need = ~exact
     if need.any():
+        # distance to a convex set is convex along the line, so the nearest point of the wall is the
+        # endpoint on the side where the furthest-reaching vertex projects
         t_idx, w_idx = np.nonzero(need)
         w = walls[w_idx]
-        ends = np.minimum(point_polygon_distance(w[:, 0], w[:, 1], cx[t_idx], cy[t_idx], r[t_idx]),
-                          point_polygon_distance(w[:, 2], w[:, 3], cx[t_idx], cy[t_idx], r[t_idx]))
+        at_b = u_top[t_idx, w_idx] > 1.0
+        ex_, ey_ = np.where(at_b, w[:, 2], w[:, 0]), np.where(at_b, w[:, 3], w[:, 1])
+        ends = point_polygon_distance(ex_, ey_, cx[t_idx], cy[t_idx], r[t_idx])
         best[t_idx, w_idx] = np.minimum(best[t_idx, w_idx], ends)
     return best
 
@@ -204,7 +210,6 @@ def rectangle_polygon_distance(ox, oy, angle, length, width, cx, cy, r):
     lx, ly = dx * co + dy * so, -dx * so + dy * co
     hl, hw = length / 2.0, width / 2.0
     best = np.full(lx.shape, np.inf)
-    exact = np.zeros(lx.shape, dtype=bool)
     outside = (np.abs(lx) > hl) | (np.abs(ly) > hw)
     # (local coordinate of c across the edge, along the edge, half-extent across, half-extent along,
     #  world direction of the local axis across the edge, world direction along it)
@@ -218,16 +223,22 @@ def rectangle_polygon_distance(ox, oy, angle, length, width, cx, cy, r):
         ks = (k0 % N_VERTS, (k0 + 1) % N_VERTS)
         reaches = [_UX[k] * nx + _UY[k] * ny for k in ks]
         top = reaches[0] >= reaches[1]
+        exact = np.zeros(lx.shape, dtype=bool)
+        pos_top = np.zeros(lx.shape)
         for j, k in enumerate(ks):
             pos = along + r * (_UX[k] * al_x + _UY[k] * al_y)
             ok = cand & (np.abs(pos) <= h_along)
             best = np.where(ok, np.minimum(best, np.maximum(0.0, gap - r * reaches[j])), best)
-            exact |= ok & (top if j == 0 else ~top)
-    need = outside & ~exact
-    if need.any():
-        kx, ky = rectangle_corners(ox[need], oy[need], angle[need], length[need], width[need])
-        corners = point_polygon_distance(kx, ky, cx[need][:, None], cy[need][:, None], r[need][:, None])
-        best[need] = np.minimum(best[need], corners.min(axis=-1))
+            is_top = top if j == 0 else ~top
+            exact |= ok & is_top
+            pos_top = np.where(is_top, pos, pos_top)
+        need = cand & ~exact
+        if need.any():  # the nearest point of this edge is its corner on the side of the top vertex
+            la = sgn[need] * h_across[need]
+            lb = np.where(pos_top[need] >= 0, 1.0, -1.0) * h_along[need]
+            wx = ox[need] + la * ax_x[need] + lb * al_x[need]
+            wy = oy[need] + la * ax_y[need] + lb * al_y[need]
+            best[need] = np.minimum(best[need], point_polygon_distance(wx, wy, cx[need], cy[need], r[need]))
     return np.where(outside, best, 0.0)
 
 

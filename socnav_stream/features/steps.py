@@ -90,12 +90,16 @@ class Steps:
     world: np.ndarray  # (T, 3) robot x, y, heading in the world frame
     values: dict[str, np.ndarray]  # the 37 non-context features by name, float64
     people_count: np.ndarray  # (T,) people present at each kept step
-    person_ids: frozenset[float]
+    raw_person_ids: np.ndarray  # ids of every person entry of every raw frame (uniqued on demand)
     flags: tuple[str, ...] = ()  # e.g. "path-efficiency-nan"
 
     @property
     def n(self) -> int:
         return int(self.t.shape[0])
+
+    @property
+    def person_ids(self) -> frozenset[float]:
+        return frozenset(np.unique(self.raw_person_ids).tolist())
 
 
 def _ttc(cx, cy, vx, vy, radius):
@@ -301,5 +305,5 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
         "episode_end": (np.arange(T) == T - 1).astype(float),
         "goal_pos_threshold": th_p, "goal_angle_threshold": gang.astype(float),
     }
-    ids = frozenset(np.unique(ep.people[..., 0][ep.people_mask]).tolist())
+    ids = ep.people[..., 0][ep.people_mask]
     return Steps(kept, n_raw, t, np.stack([rx, ry, ra], axis=1), values, hm.sum(axis=1), ids, tuple(flags))

@@ -6,10 +6,12 @@ read as what. Numbers are never changed, so reference-mode features are unaffect
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,19 @@ from socnav_stream.spec.issues import Issue, aggregate, from_validation_error, l
 from socnav_stream.spec.trajectory import Trajectory
 
 PathLike = str | os.PathLike[str]
+
+
+@contextlib.contextmanager
+def paused_gc() -> Iterator[None]:
+    """Building ~10^5 small objects at once makes the cyclic GC rescan the growing heap again and again
+    (3x the parse time on a 3000-frame file); none of them form cycles, so pause it meanwhile."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def load_json(path: PathLike) -> Any:
@@ -40,7 +55,8 @@ def parse_json_bytes(data: bytes, name: str = "<input>") -> Any:
     if not text.strip():
         raise UnreadableFileError(f"{name}: empty file")
     try:
-        return json.loads(text)
+        with paused_gc():
+            return json.loads(text)
     except json.JSONDecodeError as exc:
         raise UnreadableFileError(f"{name}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except RecursionError:
@@ -237,7 +253,8 @@ def parse_trajectory(raw: Any, *, copy_input: bool = True) -> tuple[Trajectory |
     fixer = _Fixer()
     try:
         fixer.root(raw)
-        traj = Trajectory.model_validate(raw)
+        with paused_gc():
+            traj = Trajectory.model_validate(raw)
     except ValidationError as exc:
         return None, fixer.issues + from_validation_error(exc)
     except RecursionError:
