@@ -50,7 +50,9 @@ def _infer_arch(state: dict[str, np.ndarray], given: dict[str, Any], notes: list
     hidden = int(w0.shape[0] // 3)
     layers = len([k for k in state if re.fullmatch(r"layer\.weight_ih_l\d+", k)])
     lin_idx = sorted(int(m.group(1)) for k in state if (m := re.fullmatch(r"fc_layers\.(\d+)\.weight", k)))
-    linear = [int(state[f"fc_layers.{i}.weight"].shape[0]) for i in lin_idx[:-1]]
+    sizes = [int(state[f"fc_layers.{i}.weight"].shape[0]) for i in lin_idx]
+    # the final Linear (1 output) may be present as fc_layers.<last>, or only as its alias fc
+    linear = sizes[:-1] if sizes and sizes[-1] == 1 else sizes
     first = state[f"fc_layers.{lin_idx[0]}.weight"] if lin_idx else state.get("fc.weight")
     if first is None:
         raise ModelError("checkpoint has neither 'fc.weight' nor 'fc_layers.*.weight'")
