@@ -76,9 +76,18 @@ def _load_all(paths: list[Path], table: ContextTable, cfg: TrainConfig) -> list[
 
 
 def _batches(samples: list[Sample], batch: int, shuffle: bool, drop_last: bool, rng: np.random.Generator):
-    order = rng.permutation(len(samples)) if shuffle else np.arange(len(samples))
+    """Shuffled batches of similar length: sort by length with random tie-breaking, cut into batches,
+    shuffle the batches. Random batches would pad every sequence to the longest (about 2x the work)."""
+    if shuffle:
+        lengths = np.asarray([len(s.t) for s in samples], dtype=float)
+        order = np.lexsort((rng.random(len(samples)), lengths + rng.uniform(0, 10, len(samples))))
+    else:
+        order = np.arange(len(samples))
     stop = len(order) - (len(order) % batch if drop_last and len(order) >= batch else 0)
-    for i in range(0, stop, batch):
+    starts = list(range(0, stop, batch))
+    if shuffle:
+        starts = [starts[i] for i in rng.permutation(len(starts))]
+    for i in starts:
         yield [samples[j] for j in order[i:i + batch]]
 
 
@@ -189,7 +198,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, split_dir: Path | None = None
                 opt.step()
                 total += float(loss) * len(chunk)
                 seen += len(chunk)
-                if not quiet:
+                if not quiet and (sys.stderr.isatty() or b == n_batches):
                     _progress(epoch, b, n_batches, total / max(seen, 1), start)
             train_loss = total / len(train_s)
             val_loss, _, _ = _evaluate(model, val_s, cfg.batch_size)

@@ -1,0 +1,1 @@
+"""Synthetic datasets with scripted (not human) ratings, for demo weights and end-to-end tests."""
