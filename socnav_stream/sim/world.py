@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from socnav_stream.sim._geometry import circle_distance, rect_distance, segment_distance
+from socnav_stream.sim._geometry import Shapes, circle_distance
 
 Segment = tuple[float, float, float, float]
 FURNITURE_TYPES = ("table", "chair", "plant", "shelf")
@@ -240,7 +240,10 @@ class World:
     segs: np.ndarray = field(init=False, repr=False)
     circles: np.ndarray = field(init=False, repr=False)
     rects: np.ndarray = field(init=False, repr=False)
+    shapes: Shapes = field(init=False, repr=False)
     _field: np.ndarray | None = field(init=False, repr=False, default=None)
+    _xs: np.ndarray = field(init=False, repr=False)
+    _ys: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.segs = np.asarray(self.room.walls, dtype=float).reshape(-1, 4)
@@ -248,23 +251,18 @@ class World:
                                 dtype=float).reshape(-1, 3)
         self.rects = np.array([[f.x, f.y, f.angle, f.length, f.width] for f in self.furniture
                                if f.shape != "circle"], dtype=float).reshape(-1, 5)
+        self.shapes = Shapes(self.segs, self.circles, self.rects)
 
     # -- distance queries -------------------------------------------------------------------------------
     def distances(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances (N, M) and outward normals (N, M, 2) to every wall segment and furniture piece."""
-        parts = [segment_distance(p, self.segs)]
-        if len(self.circles):
-            parts.append(circle_distance(p, self.circles))
-        if len(self.rects):
-            parts.append(rect_distance(p, self.rects))
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate([d for d, _ in parts], axis=1), np.concatenate([n for _, n in parts], axis=1)
+        return self.shapes.distance_normal(p)
 
     def clearance(self, p: np.ndarray) -> np.ndarray:
         """(N,) distance from each point to the nearest wall or furniture surface (negative inside furniture)."""
-        d, _ = self.distances(p)
-        return d.min(axis=1) if d.shape[1] else np.full(len(p), np.inf)
+        if not self.shapes.size:
+            return np.full(len(p), np.inf)
+        return self.shapes.distance(p).min(axis=1)
 
     def bounds_clearance(self, p: np.ndarray) -> np.ndarray:
         """(N,) distance to the room's outline, counting entrances as closed (negative outside)."""
@@ -323,16 +321,16 @@ class World:
         if np.any(self.free_clearance(pts) < inflation):
             return False
         if circles is not None and len(circles):
-            d, _ = circle_distance(pts, circles)
-            return bool(np.all(d >= inflation))
+            return bool(np.all(circle_distance(pts, circles) >= inflation))
         return True
 
     def plan(self, start: tuple[float, float], goal: tuple[float, float], inflation: float,
-             circles: np.ndarray | None = None) -> np.ndarray:
+             circles: np.ndarray | None = None, fallback: bool = True) -> np.ndarray | None:
         """Shortest collision-free polyline (K, 2) for a disc of radius `inflation`, start and goal included.
 
         A* on a grid of cell centres, then string-pulled by line-of-sight. `circles` (x, y, r) are extra
-        discs to keep out of (e.g. standing people). Falls back to the straight segment when no path exists.
+        discs to keep out of (e.g. standing people). With no path: the straight segment, or None when
+        `fallback` is False (so a caller can retry with fewer constraints).
         """
         fld, xs, ys = self._grid()
         free = fld >= inflation
@@ -342,14 +340,12 @@ class World:
                 free &= np.hypot(gx - cx, gy - cy) >= cr + inflation
         s, g = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
         si, gi = self._snap(free, xs, ys, s), self._snap(free, xs, ys, g)
-        if si is None or gi is None:
-            return np.stack([s, g])
-        cells = _astar(free, si, gi)
+        cells = None if si is None or gi is None else _astar(free, si, gi)
         if cells is None:
-            return np.stack([s, g])
+            return np.stack([s, g]) if fallback else None
         nx = len(xs)
         pts = [s] + [np.array([xs[c % nx], ys[c // nx]]) for c in cells[1:-1]] + [g]
-        return self._pull(pts, inflation * 0.8, circles)
+        return self._pull(pts, inflation - 0.03, circles)
 
     def _snap(self, free: np.ndarray, xs: np.ndarray, ys: np.ndarray, p: np.ndarray) -> int | None:
         """Flat index of the free cell nearest p (within 1 m), or None."""

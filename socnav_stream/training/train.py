@@ -196,7 +196,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, split_dir: Path | None = None
                 loss = loss_fn(model(torch.from_numpy(x), torch.from_numpy(lens)), y)
                 loss.backward()
                 opt.step()
-                total += float(loss) * len(chunk)
+                total += float(loss.detach()) * len(chunk)
                 seen += len(chunk)
                 if not quiet and (sys.stderr.isatty() or b == n_batches):
                     _progress(epoch, b, n_batches, total / max(seen, 1), start)

@@ -1,0 +1,183 @@
+"""Turning one episode's samples into a SocNav trajectory (the dataset format of SN26_SPEC §A).
+
+Rules (all in `Rules`, all documented in `socnav aggregator --help`):
+* a frame is made at every robot sample time; two robot samples with the same timestamp keep the one
+  received last;
+* people and objects come from the latest humans / objects sample not newer than the frame
+  (sample-and-hold), if it is at most `staleness` seconds older; otherwise the frame has none;
+* the goal comes from the latest task not newer than the frame (the opening task before that);
+* a sample older than the newest robot timestamp minus `reorder_window` is *late*: it is archived raw
+  and counted, but not used (frames already handed on would otherwise change);
+* walls, grid and area semantics come from the latest environment message.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from socnav_stream.wire.messages import Environment, ShapeMsg, Task
+
+DEFAULT_SHAPE = ShapeMsg(type="circle", width=0.5, length=0.5)
+
+
+@dataclass(frozen=True)
+class Rules:
+    idle_timeout: float = 5.0
+    """Close an episode after this many seconds (receive clock) without a robot sample."""
+    max_duration: float = 900.0
+    """Close an episode whose producer-time span exceeds this; the next one starts with the same task."""
+    staleness: float = 0.5
+    """Use a humans/objects sample for a frame only if it is at most this much older than the frame."""
+    reorder_window: float = 0.5
+    """Samples up to this much older than the newest robot sample are put in place; older ones are late."""
+    flush_interval: float = 1.0
+    """Flush the open MCAP to the OS at least this often (0: after every sample)."""
+    pre_episode: float = 2.0
+    """Keep humans/objects received this long before an episode opens, for its first frames."""
+    inline_limit: int = 4 << 20
+    """Announcements carry the trajectory inline up to this many bytes (else: query it)."""
+    max_message_bytes: int = 1 << 20
+    """Reject larger samples before parsing."""
+    rate_limit: float = 2000.0
+    """Samples per second per robot (all streams); more are dropped with an error record."""
+
+
+@dataclass
+class _Series:
+    """Samples sorted by producer time; ties keep receive order."""
+
+    times: list[float] = field(default_factory=list)
+    items: list[Any] = field(default_factory=list)
+
+    def insert(self, t: float, item: Any) -> None:
+        i = bisect.bisect_right(self.times, t)
+        self.times.insert(i, t)
+        self.items.insert(i, item)
+
+    def latest_at(self, t: float) -> Any | None:
+        i = bisect.bisect_right(self.times, t)
+        return self.items[i - 1] if i else None
+
+    def time_at(self, t: float) -> float | None:
+        i = bisect.bisect_right(self.times, t)
+        return self.times[i - 1] if i else None
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+
+@dataclass
+class EpisodeBuilder:
+    fleet: str
+    robot: str
+    episode: str
+    rules: Rules
+    env: Environment | None = None
+    robot_samples: _Series = field(default_factory=_Series)
+    humans: _Series = field(default_factory=_Series)
+    objects: _Series = field(default_factory=_Series)
+    tasks: _Series = field(default_factory=_Series)
+    counts: dict[str, int] = field(default_factory=dict)
+    late: int = 0
+    rejected: int = 0
+    newest: float = float("-inf")
+    first_task: Task | None = None
+
+    def is_late(self, t: float) -> bool:
+        return t < self.newest - self.rules.reorder_window
+
+    def add(self, stream: str, msg: Any) -> bool:
+        """Add a decoded sample; False if it was late (the caller archives it raw anyway)."""
+        self.counts[stream] = self.counts.get(stream, 0) + 1
+        if stream == "env":
+            self.env = msg
+            return True
+        if stream == "task":
+            if self.first_task is None:
+                self.first_task = msg
+            self.tasks.insert(msg.t, msg)
+            return True
+        if self.is_late(msg.t):
+            self.late += 1
+            return False
+        if stream == "robot":
+            self.robot_samples.insert(msg.t, msg)
+            self.newest = max(self.newest, msg.t)
+        elif stream == "humans":
+            self.humans.insert(msg.t, msg)
+        elif stream == "objects":
+            self.objects.insert(msg.t, msg)
+        return True
+
+    @property
+    def span(self) -> float:
+        return self.robot_samples.times[-1] - self.robot_samples.times[0] if len(self.robot_samples) else 0.0
+
+    @property
+    def task(self) -> Task | None:
+        return self.tasks.items[-1] if len(self.tasks) else self.first_task
+
+    def frames(self) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        times, items = self.robot_samples.times, self.robot_samples.items
+        shape = DEFAULT_SHAPE
+        for k, (t, r) in enumerate(zip(times, items, strict=True)):
+            if r.shape is not None:
+                shape = r.shape
+            if k + 1 < len(times) and times[k + 1] == t:
+                continue  # same timestamp: keep the sample received last
+            task = self.tasks.latest_at(t) or self.first_task
+            goal: dict[str, Any]
+            if task is None:
+                goal = {"type": "go-to", "human": None, "x": r.x, "y": r.y, "angle": r.angle,
+                        "pos_threshold": 0.0, "angle_threshold": 0.0}
+            else:
+                goal = {"type": task.type, "human": task.human, "x": task.x, "y": task.y, "angle": task.angle,
+                        "pos_threshold": task.pos_threshold, "angle_threshold": task.angle_threshold}
+            robot = {"x": r.x, "y": r.y, "angle": r.angle, "speed_x": r.speed_x, "speed_y": r.speed_y,
+                     "speed_a": r.speed_a, "shape": shape.model_dump()}
+            if r.drive:
+                robot["drive"] = r.drive
+            out.append({"timestamp": t, "robot": robot, "goal": goal,
+                        "people": self._held(self.humans, t, "people"),
+                        "objects": self._held(self.objects, t, "objects")})
+        return out
+
+    def _held(self, series: _Series, t: float, attr: str) -> list[dict[str, Any]]:
+        t_s = series.time_at(t)
+        if t_s is None or t - t_s > self.rules.staleness:
+            return []
+        sample = series.latest_at(t)
+        return [p.model_dump(exclude_none=True) for p in getattr(sample, attr)]
+
+    def trajectory(self, reason: str, aggregator: str) -> dict[str, Any]:
+        env = self.env
+        task = self.task
+        traj: dict[str, Any] = {
+            "sequence": self.frames(),
+            "walls": [list(w) for w in env.walls] if env else [],
+            "metadata": json.dumps({"fleet": self.fleet, "robot": self.robot, "episode": self.episode,
+                                    "close_reason": reason, "aggregator": aggregator,
+                                    "task_id": task.task_id if task else None}),
+        }
+        if env is not None and env.grid is not None:
+            traj["grid"] = env.grid
+        if env is not None and env.area_semantics:
+            traj["area_semantics"] = env.area_semantics
+        if task is not None and task.context:
+            traj["context_description"] = task.context
+        if task is not None and task.context_values is not None:
+            traj["context_values"] = list(task.context_values)
+        return traj
+
+
+def same_task(a: Task | None, b: Task) -> bool:
+    """Whether `b` continues the task `a` (same id; or, without ids, same type, context and goal)."""
+    if a is None:
+        return False
+    if a.task_id is not None or b.task_id is not None:
+        return a.task_id == b.task_id
+    return (a.type, a.context, a.x, a.y, a.angle) == (b.type, b.context, b.x, b.y, b.angle)

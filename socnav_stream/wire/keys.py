@@ -1,0 +1,115 @@
+"""Every Zenoh key expression of socnav-stream, and the ids that appear in them (ARCHITECTURE §2).
+
+    socnav/<fleet>/<robot>/{robot,humans,objects,task,env,episode}    producer samples
+    socnav/<fleet>/<robot>/episodes/<episode>/closed                  aggregator announcement
+    socnav/<fleet>/<robot>/episodes/<episode>/score                   worker result
+    socnav/<fleet>/<robot>/episodes/<episode>/trajectory              aggregator queryable
+    socnav/<fleet>/<robot>/errors                                     rejected samples
+    socnav/@svc/errors                                                rejections whose ids are unusable
+    socnav/@svc/<role>/<id>/status                                    periodic service status
+    socnav/alive/<role>/...                                           liveliness tokens
+
+Fleet, robot and episode ids reach file names and key segments, so they are restricted to
+[A-Za-z0-9][A-Za-z0-9_.-]{0,63} with no "..": nothing that can escape a directory or a key chunk.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "socnav"
+STREAMS = ("robot", "humans", "objects", "task", "env", "episode")
+ROLES = ("robot", "aggregator", "worker", "exporter")
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+RESERVED = frozenset({"alive", "@svc", "episodes", "errors"})
+
+
+class InvalidId(ValueError):
+    pass
+
+
+def check_id(value: str, what: str = "id") -> str:
+    """Return `value` if it is a safe id, else raise InvalidId saying why."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise InvalidId(f"{what} {value!r} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}")
+    if ".." in value:
+        raise InvalidId(f"{what} {value!r} must not contain '..'")
+    if value in RESERVED:
+        raise InvalidId(f"{what} {value!r} is reserved")
+    return value
+
+
+def is_id(value: str) -> bool:
+    try:
+        check_id(value)
+    except InvalidId:
+        return False
+    return True
+
+
+def stream(fleet: str, robot: str, name: str) -> str:
+    return f"{ROOT}/{fleet}/{robot}/{name}"
+
+
+def episode_key(fleet: str, robot: str, episode: str, leaf: str) -> str:
+    return f"{ROOT}/{fleet}/{robot}/episodes/{episode}/{leaf}"
+
+
+def closed(fleet: str, robot: str, episode: str) -> str:
+    return episode_key(fleet, robot, episode, "closed")
+
+
+def score(fleet: str, robot: str, episode: str) -> str:
+    return episode_key(fleet, robot, episode, "score")
+
+
+def trajectory(fleet: str, robot: str, episode: str) -> str:
+    return episode_key(fleet, robot, episode, "trajectory")
+
+
+def errors(fleet: str, robot: str) -> str:
+    return f"{ROOT}/{fleet}/{robot}/errors"
+
+
+SERVICE_ERRORS = f"{ROOT}/@svc/errors"
+
+
+def status(role: str, ident: str) -> str:
+    return f"{ROOT}/@svc/{role}/{ident}/status"
+
+
+def alive(role: str, *ids: str) -> str:
+    return "/".join([ROOT, "alive", role, *ids])
+
+
+ALL_CLOSED = f"{ROOT}/*/*/episodes/*/closed"
+ALL_SCORES = f"{ROOT}/*/*/episodes/*/score"
+ALL_ERRORS = f"{ROOT}/*/*/errors"
+ALL_STATUS = f"{ROOT}/@svc/*/*/status"
+
+
+def fleet_pattern(fleet: str = "*") -> str:
+    return f"{ROOT}/{fleet}/**"
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """What a received key says: fleet, robot and the stream or episode leaf (ids not yet validated)."""
+
+    fleet: str
+    robot: str
+    kind: str  # one of STREAMS, "closed", "score", "trajectory", "errors", or "" if unknown
+    episode: str | None = None
+
+
+def parse(key: str) -> ParsedKey | None:
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != ROOT or parts[1] in ("@svc", "alive"):
+        return None
+    fleet, robot = parts[1], parts[2]
+    if len(parts) == 4:
+        return ParsedKey(fleet, robot, parts[3] if parts[3] in (*STREAMS, "errors") else "")
+    if len(parts) == 6 and parts[3] == "episodes":
+        return ParsedKey(fleet, robot, parts[5] if parts[5] in ("closed", "score", "trajectory") else "", parts[4])
+    return ParsedKey(fleet, robot, "")
