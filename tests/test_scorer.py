@@ -18,21 +18,6 @@ from socnav_stream.sn26 import ModelError, ModelInfo, Scorer
 from socnav_stream.sn26.batching import buckets
 
 
-@pytest.fixture(scope="session")
-def small_model(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from socnav_stream.training.model import SN26GRU, Architecture
-    from socnav_stream.training.onnx_export import export
-
-    arch = Architecture(hidden_size=16, num_layers=2, linear_layers=(8,))
-    torch.manual_seed(7)
-    m = SN26GRU(arch).eval()
-    state = {k: v.detach().numpy() for k, v in m.state_dict().items()}
-    path = tmp_path_factory.mktemp("models") / "small.onnx"
-    export(state, arch, ModelInfo(training_data="random weights (test)", architecture=arch.as_dict()), path, m)
-    return path, m
-
-
 @pytest.fixture(scope="module")
 def table(shared_data):
     return load_table(CONTEXT_CSV)

@@ -13,9 +13,12 @@ aggregator's receive time; publish time is the producer's timestamp.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import json
 import os
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -138,12 +141,19 @@ class EpisodeArchive:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write-then-rename with a unique temp name, so concurrent writers (worker and aggregator recording
+    the same score) never move each other's temp file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 @dataclass
@@ -209,8 +219,10 @@ def record_score(json_path: Path, result: dict[str, Any]) -> bool:
     write_atomic(target, data)
     mcap_path = json_path.with_suffix(".mcap")
     if mcap_path.exists():
-        _rewrite_with_metadata(mcap_path, f"socnav.score.{result['model_id']}",
-                               {k: json.dumps(v) if not isinstance(v, str) else v for k, v in result.items()})
+        with open(mcap_path.with_name(mcap_path.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one rewrite at a time, so no score metadata is lost
+            _rewrite_with_metadata(mcap_path, f"socnav.score.{result['model_id']}",
+                                   {k: json.dumps(v) if not isinstance(v, str) else v for k, v in result.items()})
     return True
 
 
@@ -219,8 +231,8 @@ def _rewrite_with_metadata(path: Path, name: str, meta: dict[str, str]) -> None:
     src = read_episode(path)
     if src.truncated:
         return
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
         w = Writer(fh, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library="socnav-stream")
         ids: dict[str, int] = {}

@@ -58,7 +58,7 @@ class RobotState:
     pre: deque[tuple[str, Any, bytes, int, float]] = field(default_factory=lambda: deque(maxlen=2000))
     rate_window: deque[float] = field(default_factory=deque)
     throttled: int = 0
-    last_throttle_report: float = 0.0
+    last_throttle_report: float = float("-inf")
 
 
 class Aggregator:

@@ -59,7 +59,13 @@ class Producer:
         self.clock = clock
         self.shape = ShapeMsg.model_validate(shape) if isinstance(shape, dict) else shape
         self._shape_sent = False
-        self._pubs = {s: session.declare_publisher(keys.stream(self.fleet, self.robot_id, s)) for s in keys.STREAMS}
+        import zenoh
+
+        # BLOCK: a congested link slows this robot's loop instead of silently dropping its samples
+        self._pubs = {s: session.declare_publisher(keys.stream(self.fleet, self.robot_id, s),
+                                                   congestion_control=zenoh.CongestionControl.BLOCK,
+                                                   reliability=zenoh.Reliability.RELIABLE)
+                      for s in keys.STREAMS}
         self._latched: dict[str, bytes] = {}
         self._lock = threading.Lock()
         self._queryables = [session.declare_queryable(keys.stream(self.fleet, self.robot_id, s), self._answer)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -273,7 +274,7 @@ class World:
         """Clearance with entrances closed: what a robot that must stay in the room can use."""
         return np.minimum(self.clearance(p), self.bounds_clearance(p))
 
-    def sample_free(self, rng: np.random.Generator, margin: float, avoid: list[tuple[float, float, float]] = (),
+    def sample_free(self, rng: np.random.Generator, margin: float, avoid: Sequence[tuple[float, float, float]] = (),
                     side: int | None = None, tries: int = 300) -> tuple[float, float] | None:
         """A point with `margin` clearance, at least r from each (x, y, r) in `avoid`, optionally on one side."""
         xmin, ymin, xmax, ymax = self.room.bounds

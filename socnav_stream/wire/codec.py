@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -13,11 +12,12 @@ M = TypeVar("M", bound=BaseModel)
 MAX_MESSAGE_BYTES = 1 << 20  # samples are small; anything bigger is refused before parsing
 
 
-@dataclass(frozen=True)
 class Rejection(Exception):
-    field: str
-    reason: str
-    kind: str = "invalid"
+    """Why a payload was refused: the field (location) and the reason; `kind` as in ErrorRecord."""
+
+    def __init__(self, field: str, reason: str, kind: str = "invalid") -> None:
+        super().__init__(field, reason, kind)
+        self.field, self.reason, self.kind = field, reason, kind
 
     def __str__(self) -> str:
         return f"{self.field}: {self.reason}" if self.field else self.reason

@@ -147,7 +147,7 @@ class ScoreResult(_Wire):
     flavour: str
     training_data: str
     feature_mode: str
-    score: float | None
+    score: float | None = None
     error: str | None = None
     steps: int = 0
     context: dict[str, Any] | None = None
@@ -165,8 +165,8 @@ class ScoreResult(_Wire):
 class ErrorRecord(_Wire):
     """A rejected (or lost, late, throttled) sample: which robot, which key, which field, and why."""
 
-    fleet: str | None
-    robot: str | None
+    fleet: str | None = None
+    robot: str | None = None
     key: str
     kind: Literal["invalid", "oversize", "rate-limit", "queue-full", "late", "bad-key", "scoring", "internal",
                   "lost"]

@@ -223,7 +223,10 @@ class WorkerService:
             payload = encode(out)
             self._publish(keys.score(msg.fleet, msg.robot, msg.episode), payload)
             if catch_up and msg.archive is not None:
-                record_score(Path(msg.archive.trajectory), out.model_dump(mode="json"))
+                try:
+                    record_score(Path(msg.archive.trajectory), out.model_dump(mode="json"))
+                except OSError as exc:
+                    log.warning("could not record the score of %s in the archive: %s", msg.episode, exc)
 
     def _fail(self, msg: EpisodeClosed, reason: str) -> None:
         self.counters["failed"] += 1

@@ -1,0 +1,141 @@
+"""Producer → Zenoh → aggregator → archive → worker → score, on real loopback sessions."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, wait_for
+
+from socnav_stream import load_table, read_trajectory
+from socnav_stream.aggregator.archive import read_episode, score_path
+from socnav_stream.aggregator.assembly import Rules
+from socnav_stream.aggregator.service import AggregatorService
+from socnav_stream.producer import Producer, replay_trajectory
+from socnav_stream.sn26 import Scorer
+from socnav_stream.wire import keys
+from socnav_stream.worker.service import WorkerService, in_shard
+
+
+class Collector:
+    def __init__(self, session, key):
+        self.items: list[dict] = []
+        self.sub = session.declare_subscriber(key, lambda s: self.items.append(json.loads(s.payload.to_bytes())))
+
+
+@pytest.fixture
+def scorer(small_model, shared_data):
+    return Scorer(small_model[0], context_table=load_table(CONTEXT_CSV))
+
+
+def test_replay_round_trip_and_score_equals_offline(bus_pair, tmp_path, scorer, shared_data):
+    agg_session, robot_session = bus_pair
+    closed = Collector(agg_session, keys.ALL_CLOSED)
+    scores = Collector(agg_session, keys.ALL_SCORES)
+    agg = AggregatorService(agg_session, tmp_path / "archive", rules=Rules(idle_timeout=3)).start()
+    worker = WorkerService(agg_session, scorer, ident="w1").start()
+    try:
+        time.sleep(0.3)
+        producer = Producer(robot_session, "fleetA", "r1")
+        traj = read_trajectory(EXAMPLE)
+        replay_trajectory(producer, traj, rate=None, context=MUSEUM)
+        assert wait_for(lambda: scores.items, 20)
+    finally:
+        worker.stop()
+        agg.stop()
+    (ann,) = closed.items
+    assert ann["reason"] == "replay finished" and ann["frames"] == 132
+    archived = json.loads(Path(ann["archive"]["trajectory"]).read_text())
+    # the frames equal the input's (shape type is canonical lower case)
+    assert archived["sequence"] == traj.to_json_dict()["sequence"]
+    assert archived["walls"] == traj.to_json_dict()["walls"]
+    assert archived["context_description"] == MUSEUM
+    (res,) = scores.items
+    offline = scorer.score(traj, MUSEUM)
+    assert res["score"] == pytest.approx(offline.value, abs=1e-6)
+    assert res["model_id"] == offline.model_id and res["steps"] == 84
+    assert res["metrics"]["min_dist_human"] == pytest.approx(offline.metrics["min_dist_human"])
+    # the aggregator recorded the score in the archive: sidecar file and MCAP metadata
+    jpath = Path(ann["archive"]["trajectory"])
+    assert wait_for(lambda: score_path(jpath, res["model_id"]).exists(), 5)
+    meta = read_episode(ann["archive"]["mcap"]).meta
+    assert f"socnav.score.{res['model_id']}" in meta and meta["socnav.close"]["reason"] == "replay finished"
+
+
+def test_late_joining_aggregator_gets_latched_env_and_task(bus_pair, tmp_path):
+    agg_session, robot_session = bus_pair
+    producer = Producer(robot_session, "fleetA", "late")
+    producer.environment([[0, 0, 5, 0]], t=0.0)
+    producer.task(3.0, 0.0, task_id="t1", context=MUSEUM, t=0.0)
+    time.sleep(0.3)
+    closed = Collector(agg_session, keys.ALL_CLOSED)
+    agg = AggregatorService(agg_session, tmp_path, rules=Rules(idle_timeout=30, rate_limit=1e6)).start()
+    try:
+        time.sleep(1.0)  # the aggregator queries the producers' latched env/task on start
+        producer.start(t=0.0)
+        for k in range(5):
+            producer.robot(0.1 * k, 0.0, 0.0, t=0.1 * k)
+        producer.end(t=0.5)
+        assert wait_for(lambda: closed.items, 10)
+    finally:
+        agg.stop()
+    traj = closed.items[0]["trajectory"]
+    assert traj["walls"] == [[0, 0, 5, 0]] and traj["context_description"] == MUSEUM
+    assert traj["sequence"][0]["goal"]["x"] == 3.0
+
+
+def test_two_worker_shards_split_without_overlap_or_gap(bus_pair, tmp_path, scorer, shared_data):
+    agg_session, robot_session = bus_pair
+    scores = Collector(agg_session, keys.ALL_SCORES)
+    agg = AggregatorService(agg_session, tmp_path, rules=Rules(idle_timeout=30, rate_limit=1e6)).start()
+    w0 = WorkerService(agg_session, scorer, shard=(0, 2), ident="w0").start()
+    w1 = WorkerService(robot_session, scorer, shard=(1, 2), ident="w1").start()
+    n = 8
+    try:
+        time.sleep(0.3)
+        producer = Producer(robot_session, "fleetA", "r2")
+        traj = read_trajectory(EXAMPLE)
+        for i in range(n):
+            replay_trajectory(producer, traj, rate=None, task_id=f"t{i}", context=MUSEUM, t_offset=100.0 * i)
+        assert wait_for(lambda: len(scores.items) >= n, 30)
+        time.sleep(0.5)
+    finally:
+        w0.stop()
+        w1.stop()
+        agg.stop()
+    episodes = [r["episode"] for r in scores.items]
+    assert len(episodes) == len(set(episodes)) == n
+    by_worker = {r["worker"] for r in scores.items}
+    for r in scores.items:
+        shard = 0 if r["worker"] == "w0" else 1
+        assert in_shard(r["fleet"], r["robot"], r["episode"], (shard, 2))
+    assert by_worker <= {"w0", "w1"}
+
+
+def test_worker_restart_catches_up_without_duplicates(bus_pair, tmp_path, scorer, shared_data):
+    agg_session, robot_session = bus_pair
+    archive = tmp_path / "archive"
+    scores = Collector(agg_session, keys.ALL_SCORES)
+    agg = AggregatorService(agg_session, archive, rules=Rules(idle_timeout=30, rate_limit=1e6)).start()
+    try:
+        time.sleep(0.3)
+        producer = Producer(robot_session, "fleetA", "r3")
+        traj = read_trajectory(EXAMPLE)
+        for i in range(3):  # no worker running: episodes are archived unscored
+            replay_trajectory(producer, traj, rate=None, task_id=f"t{i}", context=MUSEUM, t_offset=50.0 * i)
+        assert wait_for(lambda: len(list(archive.rglob("*.mcap"))) == 3, 10)
+        w = WorkerService(agg_session, scorer, archive=archive, ident="wc").start()
+        assert wait_for(lambda: len(scores.items) == 3, 20)
+        w.stop()
+        assert w.counters["caught_up"] == 3
+        # a restarted worker finds every episode scored for its model and publishes nothing new
+        w2 = WorkerService(agg_session, scorer, archive=archive, ident="wc2").start()
+        time.sleep(1.5)
+        w2.stop()
+        assert w2.counters["caught_up"] == 0
+    finally:
+        agg.stop()
+    assert len(scores.items) == 3
+    assert len({r["episode"] for r in scores.items}) == 3
