@@ -1,4 +1,4 @@
-"""JSON Schemas of the file formats (and, later, wire messages), generated from the pydantic models.
+"""JSON Schemas of the file formats and of every wire message, generated from the pydantic models.
 
 `socnav schemas` writes them into `schemas/`; `socnav schemas --check` fails when a checked-in file
 differs from what the models generate, so a model change cannot land without its schema.
@@ -13,6 +13,7 @@ from typing import Any
 
 from socnav_stream.spec.ratings import RaterFile
 from socnav_stream.spec.trajectory import Trajectory
+from socnav_stream.wire.messages import ALL_MESSAGES
 
 
 def _schema(model: Any, title: str, description: str) -> Callable[[], dict[str, Any]]:
@@ -32,6 +33,9 @@ SCHEMAS: dict[str, Callable[[], dict[str, Any]]] = {
     "rater-file.schema.json": _schema(
         RaterFile, "SocNav rater file",
         "One submitted rating questionnaire (original and per-answer-object formats)."),
+    **{f"wire/{name}.schema.json": _schema(model, f"socnav wire message: {name}",
+                                           (model.__doc__ or name).strip().split("\n")[0])
+       for name, model in ALL_MESSAGES.items()},
 }
 
 
@@ -49,6 +53,7 @@ def write_all(directory: Path) -> list[Path]:
     out = []
     for name in SCHEMAS:
         path = directory / name
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(render(name), encoding="utf-8")
         out.append(path)
     return out

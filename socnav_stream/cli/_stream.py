@@ -179,7 +179,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         frames = 0
         for i, path in enumerate(paths):
             traj = read_trajectory(path)
-            frames += replay_trajectory(producer, traj, rate=args.rate, task_id=f"replay-{i}",
+            frames += replay_trajectory(producer, traj, rate=args.rate, task_id=f"replay-{i}", context=args.context,
                                         t_offset=time.time() - traj.sequence[0].timestamp if args.now else 0.0)
         time.sleep(args.settle)
         producer.close()
@@ -251,6 +251,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", required=True)
     p.add_argument("--rate", type=_rate, default=1.0, help="1.0 = real time, 2 = twice as fast, max = no pauses")
     p.add_argument("--now", action="store_true", help="shift timestamps to the current wall clock")
+    p.add_argument("--context", help="context text for the task (default: each file's context_description)")
     p.add_argument("--settle", type=float, default=1.0, help="seconds to wait for subscribers before and after")
     add_bus_args(p)
     p.set_defaults(run=cmd_replay)

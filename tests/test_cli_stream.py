@@ -1,0 +1,71 @@
+"""The streaming commands as separate processes through the in-process router (`socnav router`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, wait_for
+
+from socnav_stream.bus import open_session
+from socnav_stream.wire import keys
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "socnav_stream.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+
+
+def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    archive = tmp_path / "archive"
+    router = _spawn("router", "--listen", ep)
+    procs = [router]
+    try:
+        time.sleep(1.0)
+        watcher = open_session(mode="client", connect=[ep])
+        scores = []
+        watcher.declare_subscriber(keys.ALL_SCORES, lambda s: scores.append(json.loads(s.payload.to_bytes())))
+        up = _spawn("up", "--archive", str(archive), "--connect", ep, "--model", str(small_model[0]),
+                    "--context-table", str(CONTEXT_CSV), "--idle-timeout", "3", "--id", "up1")
+        procs.append(up)
+        assert wait_for(lambda: [r for r in watcher.liveliness().get(keys.alive("worker", "**"), timeout=1.0)
+                                 if r.ok is not None], 30)
+        rep = subprocess.run([sys.executable, "-m", "socnav_stream.cli", "replay", str(EXAMPLE), "--fleet", "fa",
+                              "--robot", "replayer", "--rate", "max", "--connect", ep, "--settle", "0.5",
+                              "--context", MUSEUM],
+                             capture_output=True, text=True, timeout=60)
+        assert rep.returncode == 0, rep.stderr
+        assert "replayed 1 file(s), 132 frames" in rep.stderr
+        sim = subprocess.run([sys.executable, "-m", "socnav_stream.cli", "simulate", "--robots", "2", "--duration",
+                              "40", "--rate", "max", "--fleet", "simfleet", "--connect", ep, "--settle", "0.5"],
+                             capture_output=True, text=True, timeout=120)
+        assert sim.returncode == 0, sim.stderr
+        assert wait_for(lambda: any(s["robot"] == "replayer" for s in scores)
+                        and sum(s["fleet"] == "simfleet" for s in scores) >= 2, 40)
+        watcher.close()
+    finally:
+        logs = [_stop(p) for p in reversed(procs)]
+    replayed = [s for s in scores if s["robot"] == "replayer"]
+    assert len(replayed) == 1 and replayed[0].get("score") is not None, replayed
+    assert replayed[0]["context"]["text"] == MUSEUM
+    assert "Traceback" not in "".join(logs), logs
+    files = sorted(p.name for p in archive.rglob("*.mcap"))
+    assert len(files) >= 3
+    assert (archive / "fa" / "replayer").is_dir() and (archive / "simfleet").is_dir()
