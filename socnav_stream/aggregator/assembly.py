@@ -83,6 +83,7 @@ class EpisodeBuilder:
     counts: dict[str, int] = field(default_factory=dict)
     late: int = 0
     rejected: int = 0
+    lost: int = 0
     newest: float = float("-inf")
     first_task: Task | None = None
 

@@ -59,6 +59,8 @@ class RobotState:
     rate_window: deque[float] = field(default_factory=deque)
     throttled: int = 0
     last_throttle_report: float = float("-inf")
+    last_seq: dict[str, int] = field(default_factory=dict)
+    lost: int = 0
 
 
 class Aggregator:
@@ -70,7 +72,7 @@ class Aggregator:
         self.rules = rules or Rules()
         self.source = source
         self.robots: dict[tuple[str, str], RobotState] = {}
-        self.counters: dict[str, int] = {k: 0 for k in ("samples", "rejected", "late", "outside_episode",
+        self.counters: dict[str, int] = {k: 0 for k in ("samples", "rejected", "late", "outside_episode", "lost",
                                                           "episodes_closed", "throttled", "queue_dropped",
                                                           "scores_recorded")}
         self.closed_index: dict[tuple[str, str, str], Path] = {}
@@ -121,6 +123,9 @@ class Aggregator:
                 state.episode.archive.add_rejected(key, payload, rej.reason, rej.field, rej.kind, rx_ns)
             return
         self.counters["samples"] += 1
+        seq = getattr(msg, "seq", None)
+        if seq is not None:
+            self._check_seq(state, stream, seq, key, msg.t)
         if latched:
             if stream == "env":
                 state.env = (msg, payload, rx_ns)
@@ -131,6 +136,20 @@ class Aggregator:
             self._dispatch(state, stream, msg, payload, rx, rx_ns)
         except OSError as exc:  # the archive disk: report, keep serving the other robots
             self.reject(fleet, robot, key, "internal", f"archive write failed: {exc}")
+
+    def _check_seq(self, state: RobotState, stream: str, seq: int, key: str, t: float) -> None:
+        """Producer sequence numbers: a forward gap means samples were lost on the way (e.g. while a
+        router restarted); it is counted and reported, never silent. A reset to 0 is a restarted producer."""
+        last = state.last_seq.get(stream)
+        state.last_seq[stream] = seq if last is None or seq > last or seq == 0 else last
+        if last is not None and seq > last + 1:
+            gap = seq - last - 1
+            state.lost += gap
+            self.counters["lost"] += gap
+            if state.episode is not None:
+                state.episode.builder.lost += gap
+            self.reject(state.fleet, state.robot, key, "lost",
+                        f"{gap} {stream} sample(s) missing before seq {seq} (lost in transit)", "seq", t)
 
     def _within_rate(self, state: RobotState, rx: float, key: str) -> bool:
         window = state.rate_window
@@ -248,6 +267,7 @@ class Aggregator:
         task = b.task
         closed_at = time.time()
         meta = {"reason": reason, "frames": str(len(traj["sequence"])), "late_samples": str(b.late),
+                "lost_samples": str(b.lost),
                 "rejected_samples": str(b.rejected), "closed_at": repr(closed_at),
                 "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else ""}
         mcap_path, json_path = archive.close(traj, meta)
@@ -256,7 +276,7 @@ class Aggregator:
         msg = EpisodeClosed(
             fleet=b.fleet, robot=b.robot, episode=b.episode, reason=reason,
             t_start=times[0] if times else 0.0, t_end=times[-1] if times else 0.0, frames=len(traj["sequence"]),
-            samples=dict(b.counts), late_samples=b.late, rejected_samples=b.rejected,
+            samples=dict(b.counts), late_samples=b.late, rejected_samples=b.rejected, lost_samples=b.lost,
             task=task.model_dump(exclude_none=True) if task else None, context=task.context if task else None,
             context_values=list(task.context_values) if task and task.context_values else None,
             archive=ArchivePaths(mcap=str(mcap_path), trajectory=str(json_path)), aggregator=self.source,

@@ -67,6 +67,7 @@ class Producer:
                                                    reliability=zenoh.Reliability.RELIABLE)
                       for s in keys.STREAMS}
         self._latched: dict[str, bytes] = {}
+        self._seq = {"robot": 0, "humans": 0, "objects": 0}
         self._lock = threading.Lock()
         self._queryables = [session.declare_queryable(keys.stream(self.fleet, self.robot_id, s), self._answer)
                             for s in ("env", "task")]
@@ -82,6 +83,9 @@ class Producer:
                 query.reply(keys.stream(self.fleet, self.robot_id, leaf), payload)
 
     def _send(self, stream: str, msg: Any) -> None:
+        if stream in self._seq:
+            msg.seq = self._seq[stream]
+            self._seq[stream] += 1
         payload = encode(msg)
         if stream in ("env", "task"):
             with self._lock:

@@ -189,5 +189,6 @@ def export(state: Mapping[str, np.ndarray], arch: Architecture, info: ModelInfo,
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp")
     with os.fdopen(fd, "wb") as fh:
         fh.write(data)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; a model is meant to be read by services
     os.replace(tmp, out)
     return mid, report

@@ -27,6 +27,9 @@ class _Wire(BaseModel):
     v: Literal[1] = VERSION
 
 
+Seq = Annotated[int, Field(strict=True, ge=0, le=2**62)]
+
+
 class ShapeMsg(BaseModel):
     model_config = ConfigDict(extra="ignore", strict=True)
     type: Literal["circle", "rectangle"]
@@ -38,6 +41,7 @@ class RobotSample(_Wire):
     """Robot pose (and optionally twist) at time t; one per control tick."""
 
     t: Time
+    seq: Seq | None = None  # per-stream counter from the producer: gaps reveal lost samples
     x: Num
     y: Num
     angle: Num
@@ -59,6 +63,7 @@ class PersonMsg(BaseModel):
 
 class HumansSample(_Wire):
     t: Time
+    seq: Seq | None = None  # per-stream counter from the producer: gaps reveal lost samples
     people: Annotated[list[PersonMsg], Field(max_length=MAX_PEOPLE)]
 
 
@@ -74,6 +79,7 @@ class ObjectMsg(BaseModel):
 
 class ObjectsSample(_Wire):
     t: Time
+    seq: Seq | None = None  # per-stream counter from the producer: gaps reveal lost samples
     objects: Annotated[list[ObjectMsg], Field(max_length=MAX_OBJECTS)]
 
 
@@ -130,6 +136,7 @@ class EpisodeClosed(_Wire):
     samples: dict[str, int]
     late_samples: int = 0
     rejected_samples: int = 0
+    lost_samples: int = 0
     task: dict[str, Any] | None = None
     context: str | None = None
     context_values: list[float] | None = None
