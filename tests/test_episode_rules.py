@@ -37,7 +37,7 @@ class Bus:
 @pytest.fixture
 def agg(tmp_path):
     bus = Bus()
-    a = Aggregator(tmp_path, bus, rules=Rules(idle_timeout=2.0, max_duration=5.0, staleness=0.5,
+    a = Aggregator(tmp_path, bus, rules=Rules(idle_timeout=20.0, max_duration=5.0, staleness=0.5,
                                               reorder_window=0.5, flush_interval=0.0))
     a.bus = bus  # type: ignore[attr-defined]
     return a
@@ -110,9 +110,9 @@ def test_reorder_window_and_late_samples(agg):
 def test_idle_timeout(agg):
     send(agg, "task", task())
     send(agg, "robot", robot(0.0), rx=100.0)
-    agg.tick(101.0)
+    agg.tick(119.0)
     assert not agg.bus.closed()
-    agg.tick(102.5)
+    agg.tick(120.5)
     (ep,) = agg.bus.closed()
     assert ep.reason == "idle-timeout" and ep.frames == 1
 
@@ -167,8 +167,16 @@ def test_samples_before_an_episode_are_counted_and_humans_kept(agg):
 
 def test_robot_lost_and_shutdown(agg):
     send(agg, "task", task())
-    send(agg, "robot", robot(0.0))
-    agg.robot_lost(F, R)
+    send(agg, "robot", robot(0.0), rx=10.0)
+    agg.robot_lost(F, R, now=10.5)
+    agg.tick(11.0)  # within the grace period: still open
+    assert not agg.bus.closed()
+    agg.robot_lost(F, R, now=11.0)
+    agg.robot_alive(F, R)  # it came back (e.g. a router restart)
+    agg.tick(19.9)
+    assert not agg.bus.closed()
+    agg.robot_lost(F, R, now=12.0)
+    agg.tick(17.5)
     send(agg, "task", task(tid="z"), robot="r2")
     agg.shutdown()
     reasons = sorted(e.reason for e in agg.bus.closed())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -54,6 +55,21 @@ def score(fleet: str, robot: str, episode: str, value: float | None = 0.7, model
                        reason="end", closed_at=T0 - 13.0, scored_at=scored_at, worker="w1")
 
 
+def ready(session, *keys_: str) -> None:
+    """Wait until the exporter's subscribers are known to the publishing session (no message lost to a race)."""
+    pubs = [session.declare_publisher(k) for k in keys_]
+    try:
+        assert wait_for(lambda: all(p.matching_status.matching for p in pubs), 10), keys_
+    finally:
+        for p in pubs:
+            p.undeclare()
+
+
+ALL_LEAVES = (keys.closed("fa", "r1", "e"), keys.score("fa", "r1", "e"), keys.errors("fa", "r1"), keys.SERVICE_ERRORS,
+              keys.status("worker", "w"))
+RESULTS = (keys.closed("fa", "r1", "e"), keys.score("fa", "r1", "e"))
+
+
 def put(session, key: str, msg) -> None:
     session.put(key, msg if isinstance(msg, bytes) else encode(msg))
 
@@ -91,10 +107,10 @@ def test_prometheus_metrics_over_http(bus_pair):
     sub_session, pub = bus_pair
     port = free_port()
     exp = PrometheusExporter(sub_session, host="127.0.0.1", port=port, ident="px1", max_robots_per_fleet=3,
-                             live_window=1.0).start()
+                             live_window=5.0).start()
     try:
         assert exp.url == f"http://127.0.0.1:{port}/metrics"
-        time.sleep(0.5)
+        ready(pub, *ALL_LEAVES)
         for ep, reason in (("e1", "end"), ("e2", "idle timeout")):
             put_closed(pub, closed("fa", "r1", ep, reason))
         put_closed(pub, closed("fa", "r1", "e1"))  # re-sent: counted once
@@ -121,9 +137,16 @@ def test_prometheus_metrics_over_http(bus_pair):
         put(pub, keys.errors("fa", "r1"), b"{}")
         put(pub, keys.status("worker", "w2"), b"[1, 2")
 
-        def done():
+        expected = {("socnav_exporter_messages_total", "closed"): 7, ("socnav_exporter_malformed_total", "closed"): 1,
+                    ("socnav_exporter_messages_total", "score"): 5, ("socnav_exporter_malformed_total", "score"): 2,
+                    ("socnav_exporter_messages_total", "error"): 3, ("socnav_exporter_malformed_total", "error"): 1,
+                    ("socnav_exporter_malformed_total", "status"): 1}
+
+        def done():  # every subscriber has its own callback thread: wait for all of them, not the last put
             s, _ = scrape(exp.url)
-            return s if val(s, "socnav_exporter_malformed_total", message="status") == 1 else None
+            complete = all(val(s, name, message=m) == n for (name, m), n in expected.items())
+            complete = complete and val(s, "socnav_worker_lag_seconds", worker="w1") is not None
+            return s if complete and val(s, "socnav_live_services", role="exporter") == 1 else None  # own status
 
         s = wait_for(done, 10)
         assert s, scrape(exp.url)[1]
@@ -175,7 +198,7 @@ def test_prometheus_metrics_over_http(bus_pair):
     assert val(s, "socnav_worker_lag_seconds", worker="w1") == 2.5
     assert val(s, "socnav_live_services", role="aggregator") == 1
     assert val(s, "socnav_live_services", role="worker") == 1
-    assert val(s, "socnav_live_services", role="exporter") == 1  # its own status
+    assert val(s, "socnav_live_services", role="exporter") == 1
     assert val(s, "socnav_service_up", role="aggregator", service="agg1") == 1
     assert val(s, "socnav_service_events_total", role="aggregator", service="agg1", counter="samples") == 120
 
@@ -192,6 +215,11 @@ def test_prometheus_metrics_over_http(bus_pair):
     assert "episode" not in label_names
     assert not label_values & {"e1", "e2", "e3", "e7", "bad", "x-r3", "x-r4", "x-r5"}
     assert "# TYPE socnav_sn26_score histogram" in text
+    # every series the Grafana dashboard queries is one the exporter serves
+    dashboard = (Path(__file__).resolve().parents[1] / "deploy" / "grafana" / "socnav-dashboard.json").read_text()
+    exprs = [t["expr"] for p in json.loads(dashboard)["panels"] for t in p.get("targets", [])]
+    used = set(re.findall(r"socnav_[a-z0-9_]+", " ".join(exprs)))
+    assert used and used <= {name for name, _ in s}, used - {name for name, _ in s}
 
 
 def test_prometheus_liveness_expires_and_exporter_survives_garbage(bus_pair):
@@ -199,7 +227,7 @@ def test_prometheus_liveness_expires_and_exporter_survives_garbage(bus_pair):
     exp = PrometheusExporter(sub_session, port=0, ident="px2", live_window=0.6, forget_after=30,
                              publish_status=False).start()
     try:
-        time.sleep(0.5)
+        ready(pub, *ALL_LEAVES)
         put(pub, keys.status("aggregator", "agg9"), ServiceStatus(role="aggregator", id="agg9", t=0.0, queue_depth=3))
         assert wait_for(lambda: val(scrape(exp.url)[0], "socnav_live_services", role="aggregator") == 1, 5)
         for junk in (b"", b"\xff\xfe", b"null", b"1e999", b'{"v": 2}', b"[" * 5000):
@@ -213,6 +241,17 @@ def test_prometheus_liveness_expires_and_exporter_survives_garbage(bus_pair):
         assert exp.counters["internal_errors"] == 0
     finally:
         exp.stop()
+
+
+def test_prometheus_busy_port_is_a_clear_error(bus_pair):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(ExporterError, match=f"cannot serve metrics on 127.0.0.1:{port}"):
+            PrometheusExporter(bus_pair[0], port=port).start()
 
 
 def test_key_selection_narrows_and_never_overlaps():
@@ -251,7 +290,7 @@ def test_fleet_log_joins_writes_daily_files_and_restarts_without_duplicates(bus_
 
     exp = FleetLogExporter(sub_session, out, key_exprs=["socnav/fa/**"], ident="fl1", join_wait=0.5).start()
     try:
-        time.sleep(0.5)
+        ready(pub, *RESULTS)
         publish_all()
         assert wait_for(lambda: exp.counters["written"] == 5 and exp.counters["malformed"] == 1, 10), exp.counters
     finally:
@@ -272,6 +311,7 @@ def test_fleet_log_joins_writes_daily_files_and_restarts_without_duplicates(bus_
     assert "sequence" not in json.dumps(e1)  # the inline trajectory is not copied into the log
     e2 = first["e2", "m2"]
     assert e2["announced"] and e2["reason"] == "end" and e2["samples"] == {"robot": 125, "humans": 125}
+    assert e2["late_samples"] == 0 and e2["lost_samples"] == 0 and e2["t_end"] == 12.5
     assert not first["bad", "m1"]["announced"]
     (e3,) = lines(day2)
     assert not e3["announced"] and e3["archive"] is None and e3["score"] is None and e3["error"] == "too few steps"
@@ -280,7 +320,7 @@ def test_fleet_log_joins_writes_daily_files_and_restarts_without_duplicates(bus_
     exp2 = FleetLogExporter(sub_session, out, key_exprs=["socnav/fa/**"], ident="fl2", join_wait=0.5).start()
     try:
         assert len(exp2.files.written) == 5
-        time.sleep(0.5)
+        ready(pub, *RESULTS)
         publish_all()
         put_score(pub, score("fa", "r1", "e4", 0.3))
         assert wait_for(lambda: exp2.counters["written"] == 1 and exp2.counters["duplicates"] == 5, 10), \
@@ -307,7 +347,7 @@ def test_fleet_log_repairs_a_torn_last_line(bus_pair, tmp_path):
         assert (tmp_path / (day1.name + ".torn")).read_bytes() == torn + b"\n"
         assert day2.read_bytes().endswith(b"}\n") and len(lines(day2)) == 1  # complete record: newline added
         assert exp.files.written == {("fa", "r1", "e1", "m1"), ("fa", "r1", "e5", "m1")}
-        time.sleep(0.5)
+        ready(pub, *RESULTS)
         put_score(pub, score("fa", "r1", "e1"))
         put_score(pub, score("fa", "r1", "e2"))
         put_score(pub, score("fa", "r1", "e5", scored_at=T0 + 5))
@@ -350,7 +390,7 @@ def test_fleet_log_parquet_copy(bus_pair, tmp_path):
     sub_session, pub = bus_pair
     exp = FleetLogExporter(sub_session, tmp_path, fmt="parquet", ident="fl6").start()
     try:
-        time.sleep(0.5)
+        ready(pub, *RESULTS)
         put_closed(pub, closed("fa", "r1", "e1"))
         put_score(pub, score("fa", "r1", "e1"))
         put_score(pub, score("fa", "r1", "e2", scored_at=T0 + 1))
@@ -408,6 +448,7 @@ def test_cli_processes_stop_cleanly_on_signals(tmp_path):
                 return False
 
         assert wait_for(live_exporters, 20), (prom.poll(), flog.poll())
+        ready(hub, *ALL_LEAVES)
         put(hub, keys.status("aggregator", "agg1"), ServiceStatus(role="aggregator", id="agg1", t=time.time(),
                                                                   queue_depth=4))
         put_score(hub, score("fa", "r1", "e1"))

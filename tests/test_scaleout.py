@@ -71,7 +71,7 @@ def test_two_aggregators_two_workers_simulated_fleet(tmp_path, small_model):
             assert s.wait(180) == 0, s.stderr.read().decode()
         time.sleep(2.0)
         assert wait_for(lambda: closed and len({c["episode"] for c in closed}) == len({s["episode"] for s in scores}),
-                        40)
+                        90)
         status = subprocess.run([*CLI, "status", "--json", "--connect", ep, "--archive", str(archive)],
                                 capture_output=True, text=True, timeout=60)
         watch.close()

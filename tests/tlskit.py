@@ -99,21 +99,62 @@ def _leaf(ca_key: Any, ca_cert: Any, cn: str, *, server: bool) -> tuple[bytes, b
     return _pem_key(key), cert.public_bytes(serialization.Encoding.PEM)
 
 
-def make_pki(root: Path, identities: tuple[str, ...] = IDENTITIES, *, ca_name: str = "socnav-test-ca") -> Pki:
-    """Write a CA, the router's certificate (CN router-1, SAN localhost and 127.0.0.1), a certificate per
-    identity, and auth/users.txt with a password per identity."""
+def _with_cryptography(pki: Pki, identities: tuple[str, ...], ca_name: str) -> None:
     from cryptography.hazmat.primitives import serialization
 
-    pki = Pki(root)
-    (root / "tls").mkdir(parents=True, exist_ok=True)
-    (root / "auth").mkdir(parents=True, exist_ok=True)
     ca_key, ca_cert = _ca(ca_name)
     pki.ca.write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     for name, server in (("router", True), *((i, False) for i in identities)):
         key, cert = _leaf(ca_key, ca_cert, "router-1" if name == "router" else name, server=server)
         pki.key(name).write_bytes(key)
-        os.chmod(pki.key(name), 0o600)
         pki.cert(name).write_bytes(cert)
+
+
+def _with_openssl(pki: Pki, identities: tuple[str, ...], ca_name: str) -> None:
+    """The same PKI with the openssl command (the recipe of deploy/README.md)."""
+    tls = pki.root / "tls"
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tls)
+
+    run("req", "-x509", "-new", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", f"/CN={ca_name}",
+        "-addext", "basicConstraints=critical,CA:true", "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    for name, server in (("router", True), *((i, False) for i in identities)):
+        cn = "router-1" if name == "router" else name
+        san = f"DNS:{cn},DNS:localhost,IP:127.0.0.1" if server else f"DNS:{cn}"
+        usage = "serverAuth,clientAuth" if server else "clientAuth"
+        (tls / f"{name}.ext").write_text(f"subjectAltName={san}\nextendedKeyUsage={usage}\nbasicConstraints=CA:false\n")
+        run("req", "-new", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={cn}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-days", "1",
+            "-out", f"{name}.pem", "-extfile", f"{name}.ext")
+
+
+def pki_backend() -> str | None:
+    """"cryptography" if the package is installed, else "openssl" if the command is, else None.
+    SOCNAV_TEST_PKI=openssl forces the command."""
+    import importlib.util
+    import shutil
+
+    if os.environ.get("SOCNAV_TEST_PKI") != "openssl" and importlib.util.find_spec("cryptography") is not None:
+        return "cryptography"
+    return "openssl" if shutil.which("openssl") else None
+
+
+def make_pki(root: Path, identities: tuple[str, ...] = IDENTITIES, *, ca_name: str = "socnav-test-ca") -> Pki:
+    """Write a CA, the router's certificate (CN router-1, SAN localhost and 127.0.0.1), a certificate per
+    identity, and auth/users.txt with a password per identity."""
+    import pytest
+
+    backend = pki_backend()
+    if backend is None:
+        pytest.skip("needs the cryptography package or the openssl command to make test certificates")
+    pki = Pki(root)
+    (root / "tls").mkdir(parents=True, exist_ok=True)
+    (root / "auth").mkdir(parents=True, exist_ok=True)
+    (_with_cryptography if backend == "cryptography" else _with_openssl)(pki, identities, ca_name)
+    for name in ("router", *identities):
+        os.chmod(pki.key(name), 0o600)
     users = root / "auth" / "users.txt"
     users.write_text("".join(f"{i}:{pki.password(i)}\n" for i in identities))
     os.chmod(users, 0o600)

@@ -43,6 +43,9 @@ class Rules:
     """Reject larger samples before parsing."""
     rate_limit: float = 2000.0
     """Samples per second per robot (all streams); more are dropped with an error record."""
+    lost_grace: float = 5.0
+    """Close with `robot-lost` this long after the robot's liveliness token disappears, unless it comes
+    back or samples resume first (a router restart drops every token for a moment)."""
 
 
 @dataclass

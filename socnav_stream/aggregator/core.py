@@ -61,6 +61,7 @@ class RobotState:
     last_throttle_report: float = float("-inf")
     last_seq: dict[str, int] = field(default_factory=dict)
     lost: int = 0
+    lost_at: float | None = None  # when the liveliness token disappeared (receive clock)
 
 
 class Aggregator:
@@ -202,6 +203,8 @@ class Aggregator:
             self.counters["late"] += 1
         if stream == "robot":
             ep.last_robot_rx = rx
+            if state.lost_at is not None and rx > state.lost_at:
+                state.lost_at = None  # it is sending again: not lost
 
     def _control(self, state: RobotState, msg: EpisodeControl, payload: bytes, rx: float, rx_ns: int) -> None:
         ep = state.episode
@@ -290,10 +293,16 @@ class Aggregator:
         self.publish(keys.closed(b.fleet, b.robot, b.episode), encode(msg))
         return msg
 
-    def robot_lost(self, fleet: str, robot: str) -> None:
+    def robot_lost(self, fleet: str, robot: str, now: float | None = None) -> None:
+        """The robot's liveliness token went away: close its episode after `lost_grace` unless it returns."""
         state = self.robots.get((fleet, robot))
         if state is not None and state.episode is not None:
-            self.close(state, "robot-lost")
+            state.lost_at = time.monotonic() if now is None else now
+
+    def robot_alive(self, fleet: str, robot: str) -> None:
+        state = self.robots.get((fleet, robot))
+        if state is not None:
+            state.lost_at = None
 
     def tick(self, now: float | None = None) -> None:
         """Idle timeouts and bounded flushing; call often (the service does, every 50 ms)."""
@@ -303,7 +312,10 @@ class Aggregator:
             if ep is None:
                 continue
             last = ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx
-            if now - last > self.rules.idle_timeout:
+            if state.lost_at is not None and now - state.lost_at >= self.rules.lost_grace:
+                state.lost_at = None
+                self.close(state, "robot-lost")
+            elif now - last > self.rules.idle_timeout:
                 self.close(state, "idle-timeout")
             else:
                 ep.archive.maybe_flush()

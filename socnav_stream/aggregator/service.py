@@ -67,10 +67,10 @@ class AggregatorService:
     def _on_alive(self, sample: Any) -> None:
         import zenoh
 
-        if sample.kind == zenoh.SampleKind.DELETE:
-            parts = str(sample.key_expr).split("/")
-            if len(parts) == 5:
-                self._put(("lost", parts[3], parts[4]))
+        parts = str(sample.key_expr).split("/")
+        if len(parts) == 5:
+            self._put(("lost" if sample.kind == zenoh.SampleKind.DELETE else "alive", parts[3], parts[4],
+                       time.monotonic()))
 
     def _on_query(self, query: Any) -> None:
         self._put(("query", query))
@@ -181,7 +181,9 @@ class AggregatorService:
                     threading.Thread(target=self._fetch_latched, args=((parsed.fleet, parsed.robot),),
                                      daemon=True).start()
         elif kind == "lost":
-            self._safe(self.core.robot_lost, item[1], item[2])
+            self._safe(self.core.robot_lost, item[1], item[2], item[3])
+        elif kind == "alive":
+            self._safe(self.core.robot_alive, item[1], item[2])
         elif kind == "query":
             self._safe(self._answer, item[1])
 

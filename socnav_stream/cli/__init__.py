@@ -12,12 +12,13 @@ import sys
 import traceback
 from collections.abc import Sequence
 
+from exporters import cli as _exporters
 from socnav_stream import __version__
 from socnav_stream.cli import _core, _data, _demo, _model, _ops, _stream
 from socnav_stream.errors import SocnavError
 from socnav_stream.ratings import cli as _ratings
 
-_GROUPS = (_core, _model, _data, _ratings, _stream, _ops, _demo)
+_GROUPS = (_core, _model, _data, _ratings, _stream, _ops, _exporters, _demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
@@ -27,8 +28,8 @@ def _row(res: dict[str, Any]) -> str:
     coll = int((m.get("human_collision") or 0) + (m.get("object_collision") or 0) + (m.get("wall_collision") or 0))
     score = f"{res['score']:.3f}" if res.get("score") is not None else "error"
     mind = m.get("min_dist_human")
-    return (f"{res['robot']:<10} {res['episode'][-16:]:<16} {dur if dur is not None else 0:>7.1f}s "
-            f"{res.get('reason', '')[:16]:<16} {score:>6} {coll:>10} "
+    return (f"{res['robot']:<10} {res['episode']:<30} {dur if dur is not None else 0:>7.1f}s "
+            f"{res.get('reason', '')[:18]:<18} {score:>6} {coll:>10} "
             f"{(f'{mind:.2f} m' if mind is not None else '-'):>9}")
 
 
@@ -41,6 +42,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from socnav_stream.wire import keys
     from socnav_stream.worker.service import WorkerService
 
+    logging.getLogger("socnav").setLevel(logging.WARNING)  # the table is the output; keep the log quiet
     archive = Path(args.archive)
     scorer = Scorer(args.model, context_table=demo_table())
     session = open_session()  # no endpoints: process-local, nothing leaves this process
@@ -60,13 +62,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     sub = session.declare_subscriber(keys.ALL_SCORES, on_score)
     agg = AggregatorService(session, archive, ident="demo-aggregator").start()
-    worker = WorkerService(session, scorer, ident="demo-worker").start()
+    worker = WorkerService(session, scorer, ident="demo-worker", archive=archive).start()
     info = scorer.info
     print(f"socnav demo: {args.robots} simulated robots for {args.duration:g} s, archive {archive.resolve()}")
     print(f"model {info.model_id} ({info.flavour}) trained on {info.training_data}"
           + ("" if info.human_aligned else ": NOT a human-aligned metric"))
     print()
-    print(f"{COLUMNS[0]:<10} {COLUMNS[1]:<16} {COLUMNS[2]:>8} {COLUMNS[3]:<16} {COLUMNS[4]:>6} {COLUMNS[5]:>10} "
+    print(f"{COLUMNS[0]:<10} {COLUMNS[1]:<30} {COLUMNS[2]:>8} {COLUMNS[3]:<18} {COLUMNS[4]:>6} {COLUMNS[5]:>10} "
           f"{COLUMNS[6]:>9}")
     fleet = make_fleet(session, args.robots, seed=args.seed, fleet="demo")
     try:

@@ -57,6 +57,8 @@ def add_rule_args(p: argparse.ArgumentParser) -> None:
             "inline_limit": "announcements carry the trajectory inline up to this many bytes",
             "max_message_bytes": "reject larger samples",
             "rate_limit": "samples per second per robot; more are dropped with an error record",
+            "lost_grace": "close with robot-lost this many s after the robot's liveliness token disappears "
+                          "(unless it returns or samples resume)",
         }[f.name]
         g.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default,
                        help=f"{doc} ({f.default})")
@@ -83,6 +85,19 @@ def cmd_router(args: argparse.Namespace) -> int:
     session = open_session(mode="router", listen=listen, connect=args.connect, config_file=args.config)
     print(f"socnav router {session.zid()} listening on {', '.join(listen) or 'the configured endpoints'} "
           "(Ctrl-C to stop)", file=sys.stderr)
+    if args.config:
+        # TLS, user/password and access_control apply here; plugins need zenohd (deploy/README.md)
+        import json
+
+        import zenoh
+
+        try:
+            plugins = json.loads(zenoh.Config.from_file(args.config).get_json("plugins")) or {}
+        except Exception:
+            plugins = {}
+        if plugins:
+            print(f"socnav router: ignoring plugins {', '.join(sorted(plugins))} of {args.config}: only zenohd "
+                  "loads plugins (REST, storage manager)", file=sys.stderr)
     try:
         wait_for_signal()
     finally:

@@ -7,6 +7,8 @@
   identity once per process, and on start it catches up on archived episodes of its shard that have
   no score file for its model yet. Re-scoring the same episode with the same model gives the same
   record, so a duplicate announcement never produces a different or a second result.
+* With `archive` (a local or shared archive directory) it also records each result beside the episode;
+  the aggregator does the same from the published result, and recording is idempotent.
 * The trajectory comes inline in the announcement, from the archive path when it is readable here, or
   by querying the aggregator's `.../episodes/<episode>/trajectory` queryable.
 """
@@ -222,7 +224,7 @@ class WorkerService:
                 self.last_lag = now - msg.closed_at
             payload = encode(out)
             self._publish(keys.score(msg.fleet, msg.robot, msg.episode), payload)
-            if catch_up and msg.archive is not None:
+            if (catch_up or self.archive is not None) and msg.archive is not None:
                 try:
                     record_score(Path(msg.archive.trajectory), out.model_dump(mode="json"))
                 except OSError as exc:
