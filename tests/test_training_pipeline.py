@@ -11,12 +11,12 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("sklearn")
 
-from socnav_stream.cli import main  # noqa: E402
-from socnav_stream.synth.dataset import LABEL, build_dataset  # noqa: E402
-from socnav_stream.synth.rater import RaterProfile, ideal_score  # noqa: E402
-from socnav_stream.training import transforms  # noqa: E402
-from socnav_stream.training.config import TrainConfig  # noqa: E402
-from socnav_stream.training.train import train  # noqa: E402
+from socnav_stream.cli import main
+from socnav_stream.synth.dataset import LABEL, build_dataset
+from socnav_stream.synth.rater import RaterProfile, ideal_score
+from socnav_stream.training import transforms
+from socnav_stream.training.config import TrainConfig
+from socnav_stream.training.train import train
 
 TINY = """
 hidden_size = 8
@@ -89,9 +89,19 @@ def test_train_tiny_reproducibly_then_export_evaluate_score(dataset, tmp_path, c
     model = tmp_path / "tiny.onnx"
     assert main(["export-onnx", str(a.checkpoint), "--out", str(model)]) == 0
     report = tmp_path / "eval"
+    files = sorted((out / "trajectories" / "sim").glob("*.json"))
+    (tmp_path / "fam_a.txt").write_text("".join(f"{p}\n" for p in files[:6]))
+    (tmp_path / "fam_b.txt").write_text("".join(f"{p}\n" for p in files[6:12]))
+    qual = tmp_path / "qual.yaml"
+    qual.write_text("FILES: [fam_a.txt, fam_b.txt]\nNAMES: ['0.4 m/s', '0.8 m/s']\nCOLORS: [green, orange]\n"
+                    "CONTEXTS: ['A delivery robot is navigating in a museum.', "
+                    "'A robot is working with lab samples. The samples contain a deadly virus.', "
+                    "'An office assistant robot keeps track of who is in the office today.']\n"
+                    "ABBREVIATED_CONTEXTS: [museum, lab, office]\n")
     assert main(["evaluate", "--data", str(split / "test_set.txt"), "--model", str(model), "--out", str(report),
-                 "--controls", str(out / "trajectories_control_labeled"),
+                 "--controls", str(out / "trajectories_control_labeled"), "--qualitative", str(qual),
                  "--context-table", "socnav_stream/data/contexts.csv"]) == 0
+    assert (report / "qualitative.png").stat().st_size > 5000
     data = json.loads((report / "report.json").read_text())
     assert data["n"] > 0 and set(data["sn26"]) >= {"mse", "mae", "ccc", "pearson", "spearman", "pearson_p"}
     assert "min_dist_human" in data["metrics"] and data["controls"]["groups"]

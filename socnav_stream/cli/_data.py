@@ -37,7 +37,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                           "pip install 'socnav-stream[train]'") from None
     table = load_table(args.context_table) if args.context_table else (demo_table() if args.model is None else None)
     ev = evaluate(args.data, args.out, model=args.model, table=table, control_dir=args.controls, root=args.root,
-                  threads=args.threads)
+                  threads=args.threads, qualitative=args.qualitative)
     s = ev.sn26
     print(f"{args.out}/report.md: {ev.n} samples, MSE {s['mse']:.4f}, MAE {s['mae']:.4f}, CCC {s['ccc']:.3f}, "
           f"Pearson {s['pearson']:.3f}, Spearman {s['spearman']:.3f} (model {ev.model['model_id']}, trained on "
@@ -67,4 +67,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--root", help="data root for relative paths in a split file (default: its grandparent)")
     p.add_argument("--context-table", help="context table (default: the demo table for the bundled model)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--qualitative", metavar="CONFIG", help="YAML/JSON config of the §G.5 qualitative panels")
     p.set_defaults(run=cmd_evaluate)

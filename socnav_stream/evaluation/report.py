@@ -136,7 +136,7 @@ def _controls(scorer: Scorer, control_dir: Path) -> dict[str, Any] | None:
 
 def evaluate(data: str | os.PathLike[str], out: str | os.PathLike[str], *, model: str | None = None,
              table: ContextTable | None = None, control_dir: str | None = None, root: str | None = None,
-             threads: int = 1) -> Evaluation:
+             threads: int = 1, qualitative: str | None = None) -> Evaluation:
     scorer = Scorer(model, threads=threads, context_table=table)
     files = _files(Path(data), Path(root) if root else None)
     if not files:
@@ -160,6 +160,11 @@ def evaluate(data: str | os.PathLike[str], out: str | os.PathLike[str], *, model
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
     ev.plots = _plots(outp, p, y, controls)
+    if qualitative:
+        from socnav_stream.evaluation.qualitative import qualitative_panels
+
+        qualitative_panels(qualitative, scorer, outp / "qualitative.png")
+        ev.plots.append("qualitative.png")
     _write(outp, ev, str(data))
     return ev
 
@@ -250,6 +255,8 @@ def _write(out: Path, ev: Evaluation, data: str) -> None:
                   f"{len(c['groups'])} control trajectories; MSE {c['mse']:.4f}, MAE {c['mae']:.4f} against the "
                   "per-trajectory label means.", "", "![controls](control_results.png)"]
     lines += ["", "![expected vs predicted](expected_vs_predicted.png)", ""]
+    if "qualitative.png" in ev.plots:
+        lines += ["## Qualitative panels (§G.5)", "", "![qualitative](qualitative.png)", ""]
     if ev.failed:
         lines += ["## Not scored", ""] + [f"- `{f}`: {why}" for f, why in ev.failed[:50]]
     (out / "report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
