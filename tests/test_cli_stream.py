@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 
 from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, wait_for
 
@@ -42,6 +43,8 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
         watcher = open_session(mode="client", connect=[ep])
         scores = []
         watcher.declare_subscriber(keys.ALL_SCORES, lambda s: scores.append(json.loads(s.payload.to_bytes())))
+        metrics_port = free_port()
+        procs.append(_spawn("export", "prometheus", "--listen", f"127.0.0.1:{metrics_port}", "--connect", ep))
         up = _spawn("up", "--archive", str(archive), "--connect", ep, "--model", str(small_model[0]),
                     "--context-table", str(CONTEXT_CSV), "--idle-timeout", "3", "--id", "up1")
         procs.append(up)
@@ -59,6 +62,8 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
         assert sim.returncode == 0, sim.stderr
         assert wait_for(lambda: any(s["robot"] == "replayer" for s in scores)
                         and sum(s["fleet"] == "simfleet" for s in scores) >= 2, 40)
+        time.sleep(2.5)  # a status round from every service
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
         watcher.close()
     finally:
         logs = [_stop(p) for p in reversed(procs)]
@@ -66,6 +71,14 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
     assert len(replayed) == 1 and replayed[0].get("score") is not None, replayed
     assert replayed[0]["context"]["text"] == MUSEUM
     assert "Traceback" not in "".join(logs), logs
+    # Prometheus text from this run: the fleet-level metrics, labelled by fleet and robot, no episode ids
+    for family in ("socnav_episodes_closed_total", "socnav_sn26_score_bucket", "socnav_sn26_score_last",
+                   "socnav_episode_min_distance_human_meters_bucket", "socnav_episode_path_efficiency_bucket",
+                   "socnav_episode_intrusion_ratio_b_bucket", "socnav_scoring_lag_seconds_bucket",
+                   "socnav_aggregator_queue_depth", "socnav_live_services"):
+        assert family in text, family
+    assert 'fleet="fa",robot="replayer"' in text or 'robot="replayer"' in text
+    assert "ep-2" not in text  # no episode id ever becomes a label
     files = sorted(p.name for p in archive.rglob("*.mcap"))
     assert len(files) >= 3
     assert (archive / "fa" / "replayer").is_dir() and (archive / "simfleet").is_dir()
