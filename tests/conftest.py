@@ -72,3 +72,28 @@ def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05):
             return value
         time.sleep(interval)
     return predicate()
+
+
+def spawn_cli(*args: str):
+    """`socnav ARGS...` as a separate process in its own process group (so it can be stopped as a whole)."""
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "socnav_stream.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+
+
+def stop_proc(proc, sig=None) -> str:
+    """Stop a spawned process (SIGTERM, then SIGKILL after 30 s); return its stderr."""
+    import os
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        os.killpg(proc.pid, sig or signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""

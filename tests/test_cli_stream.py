@@ -3,40 +3,22 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
 import urllib.request
 
-from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, wait_for
+from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, spawn_cli, stop_proc, wait_for
 
 from socnav_stream.bus import open_session
 from socnav_stream.wire import keys
-
-
-def _spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "socnav_stream.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
-
-
-def _stop(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
 
 
 def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     archive = tmp_path / "archive"
-    router = _spawn("router", "--listen", ep)
+    router = spawn_cli("router", "--listen", ep)
     procs = [router]
     try:
         time.sleep(1.0)
@@ -44,8 +26,8 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
         scores = []
         watcher.declare_subscriber(keys.ALL_SCORES, lambda s: scores.append(json.loads(s.payload.to_bytes())))
         metrics_port = free_port()
-        procs.append(_spawn("export", "prometheus", "--listen", f"127.0.0.1:{metrics_port}", "--connect", ep))
-        up = _spawn("up", "--archive", str(archive), "--connect", ep, "--model", str(small_model[0]),
+        procs.append(spawn_cli("export", "prometheus", "--listen", f"127.0.0.1:{metrics_port}", "--connect", ep))
+        up = spawn_cli("up", "--archive", str(archive), "--connect", ep, "--model", str(small_model[0]),
                     "--context-table", str(CONTEXT_CSV), "--idle-timeout", "3", "--id", "up1")
         procs.append(up)
         assert wait_for(lambda: [r for r in watcher.liveliness().get(keys.alive("worker", "**"), timeout=1.0)
@@ -66,7 +48,7 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
         text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
         watcher.close()
     finally:
-        logs = [_stop(p) for p in reversed(procs)]
+        logs = [stop_proc(p) for p in reversed(procs)]
     replayed = [s for s in scores if s["robot"] == "replayer"]
     assert len(replayed) == 1 and replayed[0].get("score") is not None, replayed
     assert replayed[0]["context"]["text"] == MUSEUM

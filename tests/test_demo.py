@@ -9,7 +9,7 @@ import time
 
 from mcap.reader import make_reader
 
-from socnav_stream.aggregator.archive import read_episode
+from socnav_stream.archive import read_episode
 
 
 def test_demo_runs_archives_and_scores(tmp_path):

@@ -10,9 +10,9 @@ import json
 
 import pytest
 
-from socnav_stream.aggregator.archive import read_episode
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
+from socnav_stream.archive import read_episode
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import decode
 from socnav_stream.wire.messages import EpisodeClosed, ErrorRecord

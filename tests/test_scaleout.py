@@ -10,7 +10,7 @@ import sys
 import time
 from collections import Counter
 
-from conftest import free_port, wait_for
+from conftest import free_port, spawn_cli, stop_proc, wait_for
 
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.service import AggregatorService
@@ -19,21 +19,6 @@ from socnav_stream.producer import Producer
 from socnav_stream.wire import keys
 
 CLI = [sys.executable, "-m", "socnav_stream.cli"]
-
-
-def _spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-
-
-def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> str:
-    if proc.poll() is None:
-        os.killpg(proc.pid, sig)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-    return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
 
 
 def _alive(session, role: str) -> list[str]:
@@ -51,20 +36,20 @@ def test_two_aggregators_two_workers_simulated_fleet(tmp_path, small_model):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     archive = tmp_path / "archive"
-    router = _spawn("router", "--listen", ep)
+    router = spawn_cli("router", "--listen", ep)
     procs = [router]
     try:
         time.sleep(1.0)
         watch = open_session(mode="client", connect=[ep])
         closed, scores = _collect(watch, keys.ALL_CLOSED), _collect(watch, keys.ALL_SCORES)
         for fleet in ("fleetA", "fleetB"):
-            procs.append(_spawn("aggregator", "--archive", str(archive), "--keys", f"socnav/{fleet}/**", "--id",
+            procs.append(spawn_cli("aggregator", "--archive", str(archive), "--keys", f"socnav/{fleet}/**", "--id",
                                 f"agg-{fleet}", "--connect", ep, "--idle-timeout", "5"))
         for k in range(2):
-            procs.append(_spawn("worker", "--shard", f"{k}/2", "--id", f"w{k}", "--model", str(small_model[0]),
+            procs.append(spawn_cli("worker", "--shard", f"{k}/2", "--id", f"w{k}", "--model", str(small_model[0]),
                                 "--connect", ep))
         assert wait_for(lambda: len(_alive(watch, "aggregator")) == 2 and len(_alive(watch, "worker")) == 2, 40)
-        sims = [_spawn("simulate", "--fleet", fleet, "--robots", "2", "--duration", "45", "--rate", "max",
+        sims = [spawn_cli("simulate", "--fleet", fleet, "--robots", "2", "--duration", "45", "--rate", "max",
                        "--seed", str(i), "--connect", ep, "--settle", "1")
                 for i, fleet in enumerate(("fleetA", "fleetB"))]
         for s in sims:
@@ -76,7 +61,7 @@ def test_two_aggregators_two_workers_simulated_fleet(tmp_path, small_model):
                                 capture_output=True, text=True, timeout=60)
         watch.close()
     finally:
-        logs = [_stop(p) for p in reversed(procs)]
+        logs = [stop_proc(p) for p in reversed(procs)]
     assert "Traceback" not in "".join(logs), logs
     per_episode = Counter((c["fleet"], c["robot"], c["episode"]) for c in closed)
     assert per_episode and max(per_episode.values()) == 1  # archived once
@@ -114,11 +99,12 @@ def test_router_restart_loss_is_bounded_and_reported(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     archive = tmp_path / "archive"
-    router = _spawn("router", "--listen", ep)
+    router = spawn_cli("router", "--listen", ep)
     agg = None
     try:
         time.sleep(1.0)
-        agg = _spawn("aggregator", "--archive", str(archive), "--connect", ep, "--idle-timeout", "30", "--id", "aggr")
+        agg = spawn_cli("aggregator", "--archive", str(archive), "--connect", ep, "--idle-timeout", "30",
+                        "--id", "aggr")
         robot_session = open_session(mode="client", connect=[ep])
         watch = open_session(mode="client", connect=[ep])
         closed, errors = _collect(watch, keys.ALL_CLOSED), _collect(watch, keys.ALL_ERRORS)
@@ -137,7 +123,7 @@ def test_router_restart_loss_is_bounded_and_reported(tmp_path):
             p.robot(0.05 * k, 0.0, 0.0, t=0.05 * k)
             sent += 1
             time.sleep(0.05)
-        router = _spawn("router", "--listen", ep)
+        router = spawn_cli("router", "--listen", ep)
         assert wait_for(lambda: _alive(watch, "aggregator") and _alive(watch, "robot"), 30)
         time.sleep(1.0)
         for k in range(40, 400):
@@ -150,8 +136,8 @@ def test_router_restart_loss_is_bounded_and_reported(tmp_path):
         robot_session.close()
     finally:
         if agg is not None:
-            _stop(agg)
-        _stop(router)
+            stop_proc(agg)
+        stop_proc(router)
     (ann,) = closed
     assert ann["reason"] == "done"
     lost = ann["lost_samples"]

@@ -10,9 +10,9 @@ import pytest
 from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, wait_for
 
 from socnav_stream import load_table, read_trajectory
-from socnav_stream.aggregator.archive import read_episode, score_path
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.service import AggregatorService
+from socnav_stream.archive import read_episode, score_path
 from socnav_stream.producer import Producer, replay_trajectory
 from socnav_stream.sn26 import Scorer
 from socnav_stream.wire import keys

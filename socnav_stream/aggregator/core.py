@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.aggregator.archive import EpisodeArchive, iter_active, read_episode, record_score
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules, same_task
+from socnav_stream.archive import EpisodeArchive, iter_active, read_episode, record_score
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import Rejection, decode, encode
 from socnav_stream.wire.keys import InvalidId, check_id

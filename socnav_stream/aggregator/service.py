@@ -17,6 +17,7 @@ from typing import Any
 
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
+from socnav_stream.bus.session import undeclare_all
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import encode
 from socnav_stream.wire.messages import ErrorRecord, ServiceStatus
@@ -113,12 +114,7 @@ class AggregatorService:
                 log.debug("latched query %s failed: %s", sel, exc)
 
     def stop(self, reason: str = "shutdown") -> None:
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decls.clear()
+        undeclare_all(self._decls)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=30)

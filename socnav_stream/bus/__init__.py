@@ -1,5 +1,5 @@
 """Zenoh session helpers."""
 
-from socnav_stream.bus.session import BusError, make_config, open_session
+from socnav_stream.bus.session import BusError, make_config, open_session, undeclare_all
 
-__all__ = ["BusError", "make_config", "open_session"]
+__all__ = ["BusError", "make_config", "open_session", "undeclare_all"]

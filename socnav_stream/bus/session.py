@@ -61,3 +61,13 @@ def open_session(
     except Exception as exc:
         where = ", ".join([*connect, *listen]) or "no endpoints"
         raise BusError(f"cannot open a Zenoh {mode} session ({where}): {exc}") from None
+
+
+def undeclare_all(declarations: list[Any]) -> None:
+    """Undeclare subscribers, queryables and tokens, ignoring ones already gone with a closed session."""
+    for d in declarations:
+        try:
+            d.undeclare()
+        except Exception:  # zenoh raises if the session is already closed; nothing is left to release
+            pass
+    declarations.clear()

@@ -49,7 +49,7 @@ def collect_status(session: Any, wait: float = 1.5) -> dict[str, Any]:
 
 
 def unscored(archive: Path, model_id: str | None) -> list[str]:
-    from socnav_stream.aggregator.archive import iter_episodes
+    from socnav_stream.archive import iter_episodes
 
     out = []
     for path in iter_episodes(archive):

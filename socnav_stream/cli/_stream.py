@@ -105,12 +105,16 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_aggregator(args: argparse.Namespace) -> int:
+def _aggregator(args: argparse.Namespace, session: Any) -> Any:
     from socnav_stream.aggregator.service import AggregatorService
 
+    return AggregatorService(session, args.archive, key_exprs=args.keys or ["socnav/**"], rules=rules_from(args),
+                             ident=args.id, queue_size=args.queue_size, on_full=args.on_full)
+
+
+def cmd_aggregator(args: argparse.Namespace) -> int:
     session = open_bus(args)
-    svc = AggregatorService(session, args.archive, key_exprs=args.keys or ["socnav/**"], rules=rules_from(args),
-                            ident=args.id, queue_size=args.queue_size, on_full=args.on_full)
+    svc = _aggregator(args, session)
     try:
         svc.start()
         print(f"aggregator {svc.ident} archiving {','.join(svc.key_exprs)} into {args.archive}", file=sys.stderr)
@@ -140,13 +144,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from socnav_stream.aggregator.service import AggregatorService
     from socnav_stream.worker.service import WorkerService
 
     scorer = make_worker_scorer(args)
     session = open_bus(args)
-    agg = AggregatorService(session, args.archive, key_exprs=args.keys or ["socnav/**"], rules=rules_from(args),
-                            ident=args.id, queue_size=args.queue_size, on_full=args.on_full)
+    agg = _aggregator(args, session)
     worker = WorkerService(session, scorer, key_exprs=tuple(args.keys or ["socnav/**"]), archive=args.archive,
                            ident=f"{agg.ident}-worker")
     try:

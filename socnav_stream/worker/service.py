@@ -25,7 +25,8 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.aggregator.archive import iter_episodes, record_score, score_path
+from socnav_stream.archive import iter_episodes, record_score, score_path
+from socnav_stream.bus.session import undeclare_all
 from socnav_stream.errors import SocnavError
 from socnav_stream.sn26.scorer import Scorer
 from socnav_stream.spec.reading import read_trajectory
@@ -96,12 +97,7 @@ class WorkerService:
         return self
 
     def stop(self) -> None:
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        self._decls.clear()
+        undeclare_all(self._decls)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=60)

@@ -1,4 +1,4 @@
-"""The per-episode archive: an MCAP file of every raw sample as received, plus the SocNav trajectory JSON.
+"""The episode archive format: an MCAP file of every raw sample as received, plus the SocNav trajectory JSON.
 
 Crash safety: while an episode is open its MCAP is written unchunked to `<episode>.mcap.active`, so each
 record goes straight to the file object, which is flushed to the OS at least every `flush_interval`
