@@ -258,10 +258,9 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     # walls
     W = ep.walls
     if len(W):
-        a = [np.broadcast_to(W[None, :, i], (T, len(W))) for i in range(4)]
-        cx_, cy_, rr_ = (np.broadcast_to(v[:, None], (T, len(W))) for v in (rx, ry, r_dist))
         if clean:
-            d_w = geo.segment_disc_distance(*a, cx_, cy_, rr_)
+            a = [W[None, :, i] for i in range(4)]
+            d_w = geo.segment_disc_distance(*a, rx[:, None], ry[:, None], r_dist[:, None])
         else:
             d_w = np.round(geo.walls_polygon_distance(W, rx, ry, r_dist), 2)
         dist_wall = d_w.min(axis=1)
