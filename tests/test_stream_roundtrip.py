@@ -139,3 +139,25 @@ def test_worker_restart_catches_up_without_duplicates(bus_pair, tmp_path, scorer
         agg.stop()
     assert len(scores.items) == 3
     assert len({r["episode"] for r in scores.items}) == 3
+
+
+def test_large_episodes_are_announced_without_inline_trajectory_and_served_by_query(bus_pair, tmp_path,
+                                                                                     shared_data):
+    agg_session, robot_session = bus_pair
+    closed = Collector(agg_session, keys.ALL_CLOSED)
+    agg = AggregatorService(agg_session, tmp_path, rules=Rules(idle_timeout=30, inline_limit=0)).start()
+    try:
+        time.sleep(0.3)
+        producer = Producer(robot_session, "fleetA", "big")
+        traj = read_trajectory(EXAMPLE)
+        replay_trajectory(producer, traj, rate=None, context=MUSEUM)
+        assert wait_for(lambda: closed.items, 10)
+        ann = closed.items[0]
+        assert ann.get("trajectory") is None  # over the inline limit: not carried in the announcement
+        replies = [r.ok for r in robot_session.get(keys.trajectory("fleetA", "big", ann["episode"]), timeout=5.0)
+                   if r.ok is not None]
+    finally:
+        agg.stop()
+    assert len(replies) == 1
+    served = json.loads(replies[0].payload.to_bytes())
+    assert served["sequence"] == traj.to_json_dict()["sequence"]
