@@ -13,12 +13,12 @@ from socnav_stream.errors import SocnavError
 
 
 def _require_train_extra() -> None:
-    try:
-        import onnx  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as exc:
-        raise SocnavError(f"this command needs the train extra ({exc.name} is missing): "
-                          "pip install 'socnav-stream[train]'") from None
+    import importlib.util
+
+    for name in ("torch", "onnx"):
+        if importlib.util.find_spec(name) is None:
+            raise SocnavError(f"this command needs the train extra ({name} is missing): "
+                              "pip install 'socnav-stream[train]'")
 
 
 # ---------------------------------------------------------------- score
