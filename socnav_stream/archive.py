@@ -117,9 +117,10 @@ class EpisodeArchive:
         self._fh.flush()
         self._last_flush = time.monotonic() if now is None else now
 
-    def close(self, trajectory: dict[str, Any], meta: dict[str, str]) -> tuple[Path, Path]:
-        """Attach the trajectory, finish, fsync, rename; write the JSON. Returns (mcap, json) paths."""
-        data = json.dumps(trajectory, allow_nan=False).encode()
+    def close(self, trajectory: dict[str, Any] | bytes, meta: dict[str, str]) -> tuple[Path, Path]:
+        """Attach the trajectory (a dict, or its JSON bytes), finish, fsync, rename; write the JSON.
+        Returns (mcap, json) paths."""
+        data = trajectory if isinstance(trajectory, bytes) else json.dumps(trajectory, allow_nan=False).encode()
         now = time.time_ns()
         self._w.add_attachment(now, now, TRAJECTORY_ATTACHMENT, "application/json", data)
         self._w.add_metadata("socnav.close", meta)
@@ -130,6 +131,12 @@ class EpisodeArchive:
         write_atomic(self.json_path, data)
         os.replace(self.active, self.final)
         return self.final, self.json_path
+
+    def discard(self) -> None:
+        """Drop an episode that never held a robot sample (its id is being replaced)."""
+        self.abandon()
+        with contextlib.suppress(OSError):
+            self.active.unlink()
 
     def abandon(self) -> None:
         """Stop writing (process shutdown): the .active file stays for recovery on the next start."""
@@ -210,20 +217,28 @@ def score_path(json_path: Path, model_id: str) -> Path:
     return json_path.with_name(f"{json_path.stem}.score.{model_id}.json")
 
 
-def record_score(json_path: Path, result: dict[str, Any]) -> bool:
-    """Record a score beside the episode (idempotent per model) and as MCAP metadata. True if new."""
+def record_score(json_path: Path, result: dict[str, Any], *, mcap: bool = True) -> bool:
+    """Record a score beside the episode (idempotent per model) and, with `mcap`, as MCAP metadata.
+    True if the record was new. The MCAP part rewrites the file (tens of ms): callers on a hot path
+    write the sidecar here and hand `score_into_mcap` to a background thread."""
     target = score_path(json_path, str(result["model_id"]))
     data = json.dumps(result, sort_keys=True).encode()
     if target.exists() and target.read_bytes() == data:
         return False
     write_atomic(target, data)
+    if mcap:
+        score_into_mcap(json_path, result)
+    return True
+
+
+def score_into_mcap(json_path: Path, result: dict[str, Any]) -> None:
+    """Add (or replace) the `socnav.score.<model id>` metadata record of the episode's MCAP."""
     mcap_path = json_path.with_suffix(".mcap")
     if mcap_path.exists():
         with open(mcap_path.with_name(mcap_path.name + ".lock"), "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one rewrite at a time, so no score metadata is lost
             _rewrite_with_metadata(mcap_path, f"socnav.score.{result['model_id']}",
                                    {k: json.dumps(v) if not isinstance(v, str) else v for k, v in result.items()})
-    return True
 
 
 def _rewrite_with_metadata(path: Path, name: str, meta: dict[str, str]) -> None:

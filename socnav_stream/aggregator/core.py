@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules, same_task
-from socnav_stream.archive import EpisodeArchive, iter_active, read_episode, record_score
+from socnav_stream.archive import EpisodeArchive, iter_active, read_episode, record_score, score_into_mcap
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import Rejection, decode, encode
 from socnav_stream.wire.keys import InvalidId, check_id
@@ -66,7 +66,7 @@ class RobotState:
 
 class Aggregator:
     def __init__(self, archive_root: str | os.PathLike[str], publish: Publish, *, rules: Rules | None = None,
-                 source: str = "aggregator") -> None:
+                 source: str = "aggregator", defer: Callable[[Callable[[], None]], None] | None = None) -> None:
         self.root = Path(archive_root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.publish = publish
@@ -77,6 +77,7 @@ class Aggregator:
                                                           "episodes_closed", "throttled", "queue_dropped",
                                                           "scores_recorded")}
         self.closed_index: dict[tuple[str, str, str], Path] = {}
+        self.defer = defer or (lambda job: job())  # where slow archive maintenance runs
         self._seq = 0
 
     # ------------------------------------------------------------------ errors
@@ -219,6 +220,9 @@ class Aggregator:
             if ep is not None and (len(ep.builder.robot_samples) or ep.started):
                 self.close(state, "restarted")
                 ep = None
+            elif ep is not None and wanted is not None and wanted != ep.builder.episode:
+                ep.archive.discard()  # opened by the task a moment ago, still empty: take the producer's id
+                state.episode = ep = None
             if ep is None:
                 ep = self._open(state, rx, wanted)
             ep.started = True
@@ -273,7 +277,8 @@ class Aggregator:
                 "lost_samples": str(b.lost),
                 "rejected_samples": str(b.rejected), "closed_at": repr(closed_at),
                 "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else ""}
-        mcap_path, json_path = archive.close(traj, meta)
+        data = json.dumps(traj, allow_nan=False).encode()  # serialised once: JSON file, attachment, size
+        mcap_path, json_path = archive.close(data, meta)
         self.closed_index[(b.fleet, b.robot, b.episode)] = json_path
         times = b.robot_samples.times
         msg = EpisodeClosed(
@@ -284,8 +289,7 @@ class Aggregator:
             context_values=list(task.context_values) if task and task.context_values else None,
             archive=ArchivePaths(mcap=str(mcap_path), trajectory=str(json_path)), aggregator=self.source,
             closed_at=closed_at)
-        inline = json.dumps(traj)
-        if len(inline) <= self.rules.inline_limit:
+        if len(data) <= self.rules.inline_limit:
             msg.trajectory = traj
         self.counters["episodes_closed"] += 1
         log.info("episode closed: %s/%s %s reason=%s frames=%d", b.fleet, b.robot, b.episode, reason,
@@ -345,9 +349,11 @@ class Aggregator:
             if not found:
                 return False
             path = found[0]
-        new = record_score(path, res.model_dump(mode="json"))
+        result = res.model_dump(mode="json")
+        new = record_score(path, result, mcap=False)
         if new:
             self.counters["scores_recorded"] += 1
+            self.defer(lambda: score_into_mcap(path, result))
         return new
 
     # ------------------------------------------------------------------ recovery

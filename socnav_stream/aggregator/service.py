@@ -24,6 +24,7 @@ from socnav_stream.wire.messages import ErrorRecord, ServiceStatus
 
 log = logging.getLogger("socnav.aggregator")
 STATUS_INTERVAL = 1.0
+_WANTED = frozenset((*keys.STREAMS, "score"))
 TICK = 0.05
 
 
@@ -40,7 +41,9 @@ class AggregatorService:
         self.key_exprs = list(key_exprs)
         self.ident = ident or f"agg-{os.getpid()}"
         keys.check_id(self.ident, "aggregator id")
-        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident)
+        self._jobs: queue.Queue[Any] = queue.Queue()
+        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident,
+                               defer=self._jobs.put)
         self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=queue_size)
         self.on_full = on_full
         self._stop = threading.Event()
@@ -63,7 +66,10 @@ class AggregatorService:
                 self.core.counters["queue_dropped"] += 1
 
     def _on_sample(self, sample: Any) -> None:
-        self._put(("sample", str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
+        key = str(sample.key_expr)
+        if key.rsplit("/", 1)[-1] not in _WANTED:  # errors, announcements, status: not ours to ingest
+            return
+        self._put(("sample", key, sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -97,8 +103,28 @@ class AggregatorService:
         self._decls.append(self.session.liveliness().declare_token(keys.alive("aggregator", self.ident)))
         self._thread = threading.Thread(target=self._run, name=f"socnav-{self.ident}", daemon=True)
         self._thread.start()
+        self._maint = threading.Thread(target=self._maintain, name=f"socnav-{self.ident}-archive", daemon=True)
+        self._maint.start()
         threading.Thread(target=self._fetch_latched, args=(None,), daemon=True).start()
         return self
+
+    def _maintain(self) -> None:
+        """Slow archive upkeep (adding scores to finished MCAP files) off the ingest thread."""
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            try:
+                job()
+            except Exception:
+                log.exception("archive maintenance failed")
+
+    def close_open(self, reason: str = "shutdown") -> threading.Event:
+        """Close every open episode (on the processing thread, after everything already queued) but keep
+        serving, e.g. to record their scores. The returned event is set once it is done."""
+        done = threading.Event()
+        self.queue.put(("close-all", reason, done))
+        return done
 
     def _fetch_latched(self, robot: tuple[str, str] | None) -> None:
         """Ask producers' queryables for their latest env and task (late join)."""
@@ -121,6 +147,9 @@ class AggregatorService:
         self._drain()
         self.core.shutdown(reason)
         self._status()
+        if getattr(self, "_maint", None) is not None:
+            self._jobs.put(None)
+            self._maint.join(timeout=120)
 
     def __enter__(self) -> AggregatorService:
         return self.start()
@@ -176,6 +205,9 @@ class AggregatorService:
                 if state is not None and state.env is None:
                     threading.Thread(target=self._fetch_latched, args=((parsed.fleet, parsed.robot),),
                                      daemon=True).start()
+        elif kind == "close-all":
+            self._safe(self.core.shutdown, item[1])
+            item[2].set()
         elif kind == "lost":
             self._safe(self.core.robot_lost, item[1], item[2], item[3])
         elif kind == "alive":

@@ -62,7 +62,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     sub = session.declare_subscriber(keys.ALL_SCORES, on_score)
     agg = AggregatorService(session, archive, ident="demo-aggregator").start()
-    worker = WorkerService(session, scorer, ident="demo-worker", archive=archive).start()
+    worker = WorkerService(session, scorer, ident="demo-worker").start()
     info = scorer.info
     print(f"socnav demo: {args.robots} simulated robots for {args.duration:g} s, archive {archive.resolve()}")
     print(f"model {info.model_id} ({info.flavour}) trained on {info.training_data}"
@@ -76,11 +76,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     finally:
         for r in fleet:
             r.producer.close()
-        agg.stop()  # closes what is still open; the worker scores it
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and worker.queue.qsize():
+        agg.close_open("demo stopped").wait(30)  # whatever is still open; the worker scores it
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # until every closed episode is scored and its score recorded
+            closed = agg.core.counters["episodes_closed"]
+            if closed and len(results) >= closed and agg.core.counters["scores_recorded"] >= closed:
+                break
             time.sleep(0.1)
-        time.sleep(0.5)
+        agg.stop()
         worker.stop()
         sub.undeclare()
         session.close()

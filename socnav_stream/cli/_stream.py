@@ -157,8 +157,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"up: aggregator + worker, archive {args.archive}, model {scorer.info.label()}", file=sys.stderr)
         wait_for_signal()
     finally:
+        agg.close_open().wait(30)  # close what is open while the worker still runs, so it is scored
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (agg.queue.qsize() or worker.queue.qsize()):
+            time.sleep(0.1)
+        time.sleep(0.5)
         agg.stop()
-        time.sleep(0.2)
         worker.stop()
         session.close()
     return 0

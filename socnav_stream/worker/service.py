@@ -7,8 +7,8 @@
   identity once per process, and on start it catches up on archived episodes of its shard that have
   no score file for its model yet. Re-scoring the same episode with the same model gives the same
   record, so a duplicate announcement never produces a different or a second result.
-* With `archive` (a local or shared archive directory) it also records each result beside the episode;
-  the aggregator does the same from the published result, and recording is idempotent.
+* Results are recorded in the archive by the aggregator that owns it (from the published result); the
+  worker records them itself only for episodes it catches up on, when no aggregator may be listening.
 * The trajectory comes inline in the announcement, from the archive path when it is readable here, or
   by querying the aggregator's `.../episodes/<episode>/trajectory` queryable.
 """
@@ -29,7 +29,7 @@ from socnav_stream.archive import iter_episodes, record_score, score_path
 from socnav_stream.bus.session import undeclare_all
 from socnav_stream.errors import SocnavError
 from socnav_stream.sn26.scorer import Scorer
-from socnav_stream.spec.reading import read_trajectory
+from socnav_stream.spec.reading import parse_trajectory, read_trajectory
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import Rejection, decode, encode
 from socnav_stream.wire.messages import ArchivePaths, EpisodeClosed, ErrorRecord, ScoreResult, ServiceStatus
@@ -166,7 +166,11 @@ class WorkerService:
 
     def _trajectory(self, msg: EpisodeClosed) -> Any:
         if msg.trajectory is not None:
-            return read_trajectory(msg.trajectory)
+            traj, issues = parse_trajectory(msg.trajectory, copy_input=False)  # the dict is ours: no copy
+            if traj is None:
+                errors = "; ".join(i.format() for i in issues if i.severity == "error")[:500]
+                raise SocnavError(f"announced trajectory is invalid: {errors}")
+            return traj
         if msg.archive is not None and Path(msg.archive.trajectory).is_file():
             return read_trajectory(msg.archive.trajectory)
         for reply in self.session.get(keys.trajectory(msg.fleet, msg.robot, msg.episode), timeout=5.0):
@@ -220,7 +224,7 @@ class WorkerService:
                 self.last_lag = now - msg.closed_at
             payload = encode(out)
             self._publish(keys.score(msg.fleet, msg.robot, msg.episode), payload)
-            if (catch_up or self.archive is not None) and msg.archive is not None:
+            if catch_up and msg.archive is not None:
                 try:
                     record_score(Path(msg.archive.trajectory), out.model_dump(mode="json"))
                 except OSError as exc:

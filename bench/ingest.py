@@ -1,0 +1,476 @@
+"""Benchmark: robot-sample ingest over loopback Zenoh (run as `python bench/ingest.py [--quick]`).
+
+One publisher process (multiprocessing, spawn) holds a `Producer` per robot (BLOCK congestion control,
+reliable) on a Zenoh client session connected to this process's listening peer session on 127.0.0.1 (a
+free port). For each total rate (samples/s, spread round-robin over R robots, bounded step duration) it
+publishes valid `RobotSample` JSON with `Producer.publish_raw` (pre-formatted bytes with increasing t and
+a per-robot seq; one of them is checked with `wire.decode` first) to, in turn:
+  (a) raw: a Zenoh subscriber whose callback only validates (`wire.decode(RobotSample, payload)`);
+  (b) aggregator: `AggregatorService(session, tmpdir, rules=Rules(rate_limit=1e9, idle_timeout=60))`, with
+      archiving on and one episode open per robot (environment + task + start sent first); processed
+      samples are `service.core.counters["samples"]` (delta over the timed step), drops
+      `counters["queue_dropped"]`.
+A rate is *sustained* when the publisher actually offered it (achieved >= 99 % of the target), >= 99.9 %
+of what was sent was processed, nothing was dropped, and the backlog was gone within 1 s of the last send.
+Capacity: the publisher unpaced for one step against raw, "raw, queued" (the service's enqueue + one
+dequeuing thread that validates) and the aggregator. Aggregator RSS (VmRSS of this process, measured first
+while the heap is fresh) with 0 and 100 open episodes of 600 robot samples each (and 100 more of 600 robot +
+600 humans samples). Logging is configured like the CLI (INFO) but written to /dev/null and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import multiprocessing as mp
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+BENCH = Path(__file__).resolve().parent
+for p in (BENCH, BENCH.parent):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+from _common import free_port, machine, rss_bytes, service_logging, table  # noqa: E402
+
+from socnav_stream.aggregator.assembly import Rules  # noqa: E402
+from socnav_stream.aggregator.service import AggregatorService  # noqa: E402
+from socnav_stream.bus import open_session  # noqa: E402
+from socnav_stream.wire import RobotSample, decode  # noqa: E402
+
+FLEET = "bench"
+ROBOTS = 20
+RATES = (500, 1000, 2000, 5000, 10000, 20000, 40000, 80000, 150000)
+RATES_QUICK = (1000, 5000, 20000)
+STEP_S, STEP_S_QUICK = 5.0, 2.0
+RSS_EPISODES, RSS_SAMPLES = 100, 600
+DELIVERED_MIN, OFFERED_MIN, DRAIN_MAX_S = 0.999, 0.99, 1.0
+RATIO_TARGET = 50.0
+ROBOT_FMT = ('{"v":1,"t":%.4f,"seq":%d,"x":%.4f,"y":%.4f,"angle":%.4f,"speed_x":0.5,"speed_y":0.0,'
+             '"speed_a":0.1}')
+HUMANS_FMT = '{"v":1,"t":%.4f,"seq":%d,"people":[%s]}'
+
+
+# ----------------------------------------------------------------------------- publisher process
+
+def _publisher(endpoint: str, conn: Any) -> None:
+    from socnav_stream.producer import Producer
+
+    session = open_session(mode="client", connect=[endpoint])
+    producers: dict[str, Producer] = {}
+    clock: dict[str, float] = {}  # next producer timestamp per robot (strictly increasing)
+    seq: dict[tuple[str, str], int] = {}
+
+    def prod(name: str) -> Producer:
+        if name not in producers:
+            producers[name] = Producer(session, FLEET, name)
+            clock[name] = 1000.0
+        return producers[name]
+
+    def robot_payload(name: str) -> bytes:
+        t = clock[name]
+        clock[name] = t + 0.01
+        k = seq.get((name, "robot"), 0)
+        seq[(name, "robot")] = k + 1
+        return (ROBOT_FMT % (t, k, 0.001 * (k % 5000), 0.5, 0.0)).encode()
+
+    def humans_payload(name: str) -> bytes:
+        t = clock[name] - 0.005
+        k = seq.get((name, "humans"), 0)
+        seq[(name, "humans")] = k + 1
+        people = ",".join(f'{{"id":{j},"x":{1.0 + j:.3f},"y":{0.01 * (k % 300):.3f},"angle":0.0}}' for j in range(5))
+        return (HUMANS_FMT % (t, k, people)).encode()
+
+    clock["check"] = 0.0
+    decode(RobotSample, robot_payload("check"))  # the bytes we send are valid samples
+    conn.send("ready")
+    while True:
+        cmd = conn.recv()
+        op = cmd[0]
+        if op == "open":  # environment, task and start for each robot (opens its episode)
+            for name in cmd[1]:
+                p = prod(name)
+                p.environment([[0.0, 0.0, 10.0, 0.0], [10.0, 0.0, 10.0, 10.0]], t=clock[name])
+                p.task(8.0, 8.0, task_id=f"task-{name}-{clock[name]:.0f}", context_values=[50.0] * 10, t=clock[name])
+                p.start(t=clock[name])
+            conn.send(3 * len(cmd[1]))
+        elif op == "run":  # ("run", robots, rate, duration, with_humans)
+            names, rate, duration, with_humans = cmd[1], cmd[2], cmd[3], cmd[4]
+            for name in names:
+                prod(name)
+            per = 2 if with_humans else 1
+            unpaced = rate is None  # as fast as the publisher (and back-pressure) allows, for `duration`
+            total = 1 << 62 if unpaced else int(rate * duration)
+            deadline = duration if unpaced else duration + 2.0
+            sent = 0
+            n = len(names)
+            t0 = time.perf_counter()
+            while sent < total:
+                elapsed = time.perf_counter() - t0
+                if elapsed > deadline:
+                    break
+                due = min(total, sent + 200) if unpaced else min(total, int(elapsed * rate) + 1)
+                if sent >= due:
+                    time.sleep(min(0.001, (sent + 1) / rate - elapsed))
+                    continue
+                while sent < due:
+                    name = names[(sent // per) % n]
+                    if with_humans and sent % 2 == 0:
+                        producers[name].publish_raw("humans", humans_payload(name))
+                    else:
+                        producers[name].publish_raw("robot", robot_payload(name))
+                    sent += 1
+            conn.send((sent, time.perf_counter() - t0))
+        elif op == "end":
+            for name in cmd[1]:
+                producers[name].end("bench", t=clock[name])
+            conn.send(len(cmd[1]))
+        elif op == "quit":
+            break
+    for p in producers.values():
+        p.close()
+    session.close()
+    conn.send("bye")
+
+
+class Publisher:
+    def __init__(self, endpoint: str) -> None:
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_publisher, args=(endpoint, child), daemon=True)
+        self.proc.start()
+        assert self._answer(60, "start") == "ready"
+
+    def call(self, *cmd: Any, timeout: float = 120.0) -> Any:
+        self.conn.send(cmd)
+        return self._answer(timeout, cmd[0])
+
+    def _answer(self, timeout: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout
+        while not self.conn.poll(0.2):
+            if not self.proc.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"publisher process did not answer {what!r}")
+        return self.conn.recv()
+
+    def close(self) -> None:
+        try:
+            self.call("quit", timeout=30)
+        finally:
+            self.proc.join(timeout=10)
+            if self.proc.is_alive():
+                self.proc.terminate()
+
+
+# ----------------------------------------------------------------------------- consumers
+
+def wait_count(read: Any, target: int, stall_s: float = 1.5, limit_s: float = 20.0) -> tuple[int, float]:
+    """Poll `read()` until it reaches `target` or stops growing for `stall_s`; (count, time it last grew)."""
+    last, last_change = read(), time.perf_counter()
+    deadline = last_change + limit_s
+    while last < target and time.perf_counter() < deadline:
+        time.sleep(0.01)
+        now_v = read()
+        if now_v != last:
+            last, last_change = now_v, time.perf_counter()
+        elif time.perf_counter() - last_change > stall_s:
+            break
+    return last, last_change
+
+
+def run_raw(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
+    counts = {"ok": 0, "bad": 0}
+
+    def on_sample(sample: Any) -> None:
+        try:
+            decode(RobotSample, sample.payload.to_bytes())
+            counts["ok"] += 1
+        except Exception:
+            counts["bad"] += 1
+
+    sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", on_sample)
+    time.sleep(0.5)
+    sent, elapsed = pub.call("run", names, rate, duration, False)
+    t_end = time.perf_counter()
+    _, t_last = wait_count(lambda: counts["ok"] + counts["bad"], sent)
+    sub.undeclare()
+    return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"], "dropped": 0,
+            "drain": max(0.0, t_last - t_end), "depth": 0}
+
+
+def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
+    """Like `run_raw`, but with the aggregator service's hand-off: the callback only enqueues what
+    `AggregatorService._on_sample` enqueues, and one thread dequeues and validates (no archive, no assembly)."""
+    import queue
+
+    q: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=20000)
+    counts = {"ok": 0, "bad": 0, "dropped": 0, "depth": 0}
+    stop = threading.Event()
+
+    def on_sample(sample: Any) -> None:
+        try:
+            q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
+        except queue.Full:
+            counts["dropped"] += 1
+
+    def work() -> None:
+        while not stop.is_set():
+            try:
+                item = q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            counts["depth"] = max(counts["depth"], q.qsize())
+            try:
+                decode(RobotSample, item[1])
+                counts["ok"] += 1
+            except Exception:
+                counts["bad"] += 1
+
+    worker = threading.Thread(target=work, daemon=True)
+    worker.start()
+    sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", on_sample)
+    time.sleep(0.5)
+    sent, elapsed = pub.call("run", names, rate, duration, False)
+    t_end = time.perf_counter()
+    _, t_last = wait_count(lambda: counts["ok"] + counts["bad"] + counts["dropped"], sent)
+    sub.undeclare()
+    stop.set()
+    worker.join()
+    return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"],
+            "dropped": counts["dropped"], "drain": max(0.0, t_last - t_end), "depth": counts["depth"]}
+
+
+def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float,
+                   root: Path) -> dict[str, Any]:
+    svc = AggregatorService(session, root, rules=Rules(rate_limit=1e9, idle_timeout=60)).start()
+    c = svc.core.counters
+    try:
+        time.sleep(0.5)
+        n_open = pub.call("open", names)
+        wait_count(lambda: c["samples"], n_open, stall_s=1.0)
+        time.sleep(0.5)  # the latched env/task replies to the start-up query are counted too; let them land
+        base, base_drop, base_lost = c["samples"], c["queue_dropped"], c.get("lost", 0)
+        depth = {"max": 0}
+        stop = threading.Event()
+
+        def watch() -> None:
+            while not stop.is_set():
+                depth["max"] = max(depth["max"], svc.queue.qsize())
+                time.sleep(0.02)
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        sent, elapsed = pub.call("run", names, rate, duration, False)
+        t_end = time.perf_counter()
+        _, t_last = wait_count(lambda: c["samples"] - base + c["queue_dropped"] - base_drop, sent)
+        stop.set()
+        watcher.join()
+        result = {"sent": sent, "elapsed": elapsed, "received": c["samples"] - base, "bad": c["rejected"],
+                  "dropped": c["queue_dropped"] - base_drop, "lost": c.get("lost", 0) - base_lost,
+                  "drain": max(0.0, t_last - t_end), "depth": depth["max"], "open": len(svc.core.open_episodes())}
+        pub.call("end", names)
+    finally:
+        svc.stop()
+    return result
+
+
+def sustained(r: dict[str, Any], rate: float, duration: float) -> bool:
+    offered = r["sent"] / r["elapsed"] >= OFFERED_MIN * rate and r["sent"] >= OFFERED_MIN * rate * duration
+    return (offered and r["received"] >= DELIVERED_MIN * r["sent"] and r["dropped"] == 0
+            and r["drain"] <= DRAIN_MAX_S)
+
+
+def rss_test(session: Any, pub: Publisher, root: Path, humans: bool = True) -> list[tuple[str, int, int]]:
+    """(label, open episodes, RSS bytes) after each phase."""
+    svc = AggregatorService(session, root, rules=Rules(rate_limit=1e9, idle_timeout=600)).start()
+    c = svc.core.counters
+    out = []
+    try:
+        time.sleep(0.5)
+        # warm-up: one episode through its whole life, so every code path is loaded before the baseline
+        pub.call("open", ["warm"])
+        pub.call("run", ["warm"], 5000.0, RSS_SAMPLES / 5000.0, True)
+        pub.call("end", ["warm"])
+        wait_count(lambda: c["episodes_closed"], 1)
+        time.sleep(0.5)
+        gc.collect()
+        out.append(("0 open episodes (after a warm-up episode)", len(svc.core.open_episodes()), rss_bytes()))
+        phases = [("robot samples only", "m", False), ("robot + humans (5 people)", "h", True)]
+        for label, prefix, with_humans in phases[:2 if humans else 1]:
+            names = [f"{prefix}{i:03d}" for i in range(RSS_EPISODES)]
+            before = c["samples"]
+            n_open = pub.call("open", names)
+            per = RSS_SAMPLES * (2 if with_humans else 1)
+            sent, _ = pub.call("run", names, 8000.0, RSS_EPISODES * per / 8000.0, with_humans)
+            wait_count(lambda before=before: c["samples"] - before, n_open + sent, limit_s=60)
+            time.sleep(0.5)
+            gc.collect()
+            out.append((f"+{RSS_EPISODES} open episodes, {RSS_SAMPLES} {label} each",
+                        len(svc.core.open_episodes()), rss_bytes()))
+        if c["queue_dropped"]:
+            print(f"warning: {c['queue_dropped']} samples dropped during the RSS test")
+        active = sum(f.stat().st_size for f in root.rglob("*.mcap.active"))
+        out.append((f"(archive on disk: {active / 2**20:.1f} MiB in open .mcap.active files)", -1, 0))
+        opened = [f"{prefix}{i:03d}" for _, prefix, _ in phases[:2 if humans else 1] for i in range(RSS_EPISODES)]
+        pub.call("end", opened)
+        wait_count(lambda: c["episodes_closed"], 1 + len(opened), limit_s=120)
+        gc.collect()
+        out.append(("after closing all of them", len(svc.core.open_episodes()), rss_bytes()))
+    finally:
+        svc.stop()
+    return out
+
+
+def profile_handle(n: int = 20000) -> None:
+    """cProfile of `Aggregator.handle_sample` (the processing thread's per-sample work) on n robot samples of
+    20 robots with open episodes, no Zenoh."""
+    import cProfile
+    import io
+    import pstats
+
+    from socnav_stream.aggregator.core import Aggregator
+    from socnav_stream.wire import Environment, EpisodeControl, Task, encode
+
+    with tempfile.TemporaryDirectory(prefix="socnav-ingest-prof-") as root:
+        agg = Aggregator(root, lambda k, v: None, rules=Rules(rate_limit=1e9, idle_timeout=60))
+        names = [f"p{i:02d}" for i in range(ROBOTS)]
+        for name in names:
+            agg.handle_sample(f"socnav/{FLEET}/{name}/env", encode(Environment(t=1.0, walls=[(0.0, 0.0, 1.0, 0.0)])))
+            agg.handle_sample(f"socnav/{FLEET}/{name}/task", encode(Task(t=1.0, task_id="t", x=1.0, y=1.0)))
+            agg.handle_sample(f"socnav/{FLEET}/{name}/episode", encode(EpisodeControl(t=1.0, action="start")))
+        payloads = [(f"socnav/{FLEET}/{names[k % ROBOTS]}/robot",
+                     (ROBOT_FMT % (2.0 + 0.01 * (k // ROBOTS), k // ROBOTS, 0.001 * k, 0.5, 0.0)).encode())
+                    for k in range(n)]
+        t0 = time.perf_counter()
+        for key, payload in payloads[: n // 2]:
+            agg.handle_sample(key, payload)
+        plain = (time.perf_counter() - t0) / (n // 2)
+        prof = cProfile.Profile()
+        prof.enable()
+        for key, payload in payloads[n // 2:]:
+            agg.handle_sample(key, payload)
+        prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(14)
+    text = out.getvalue()
+    site = str(Path(pstats.__file__).resolve().parent) + "/"
+    print(f"Aggregator.handle_sample without Zenoh: {1e6 * plain:.1f} us per robot sample "
+          f"(= {1 / plain:.0f} samples/s on one thread); cProfile of {n - n // 2} more, top 14 by own time:")
+    print(text[text.find("ncalls"):].rstrip().replace(str(BENCH.parent) + "/", "").replace(site, ""))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="3 rates, 2 s steps (< 60 s)")
+    parser.add_argument("--profile", action="store_true", help="also cProfile Aggregator.handle_sample offline")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    from importlib.metadata import version
+
+    import pydantic
+
+    for line in machine([("eclipse-zenoh", version("eclipse-zenoh")), ("pydantic", pydantic.__version__),
+                         ("mcap", version("mcap"))]):
+        print(line)
+    log_counts = service_logging()
+    rates = RATES_QUICK if args.quick else RATES
+    duration = STEP_S_QUICK if args.quick else STEP_S
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    session = open_session(listen=[endpoint])
+    pub = Publisher(endpoint)
+    names = [f"r{i:02d}" for i in range(ROBOTS)]
+    print(f"topology: this process = listening peer on {endpoint} (consumer); 1 publisher process = client "
+          f"session, {ROBOTS} Producers (BLOCK, reliable), raw puts of RobotSample JSON (~150 B), round-robin; "
+          f"{duration:g} s per step")
+    tmp = tempfile.TemporaryDirectory(prefix="socnav-ingest-")
+    results: dict[tuple[str, int], dict[str, Any]] = {}
+    try:
+        time.sleep(1.0)
+        # first, while this process's heap is fresh: freed memory from the rate steps would hide growth
+        rss = rss_test(session, pub, Path(tmp.name) / "rss", humans=not args.quick)
+        for rate in rates:
+            results[("raw", rate)] = run_raw(session, pub, names, rate, duration)
+            results[("aggregator", rate)] = run_aggregator(session, pub, names, rate, duration,
+                                                           Path(tmp.name) / f"agg-{rate}")
+            r, a = results[("raw", rate)], results[("aggregator", rate)]
+            print(f"  {rate:>6}/s: raw {r['received']}/{r['sent']}, aggregator {a['received']}/{a['sent']} "
+                  f"(dropped {a['dropped']}); log records so far {log_counts}", flush=True)
+        capacity = {"raw": run_raw(session, pub, names, None, duration),
+                     "raw, queued (the service's hand-off)": run_queued(session, pub, names, None, duration),
+                     "aggregator": run_aggregator(session, pub, names, None, duration, Path(tmp.name) / "agg-max")}
+    finally:
+        pub.close()
+        session.close()
+        tmp.cleanup()
+
+    print()
+    rows = []
+    best = {"raw": 0, "aggregator": 0}
+    for (kind, rate), r in results.items():
+        ok = sustained(r, rate, duration)
+        if ok:
+            best[kind] = max(best[kind], rate)
+        rows.append((kind, rate, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
+                     f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"], r.get("lost", "-"),
+                     r["depth"] if kind == "aggregator" else "-", f"{r['drain']:.2f}", "yes" if ok else "no"))
+    rows.sort(key=lambda row: (row[0] != "raw", row[1]))
+    print(table(("consumer", "target /s", "sent", "achieved send /s", "processed", "processed/sent",
+                 "queue drops", "seq gaps", "max queue depth", "backlog after last send (s)", "sustained"), rows))
+    print()
+    print("per rate, aggregator vs raw (processed/sent):")
+    for rate in rates:
+        r, a = results[("raw", rate)], results[("aggregator", rate)]
+        print(f"  {rate:>6}/s: raw {100 * r['received'] / max(1, r['sent']):.2f} %, aggregator "
+              f"{100 * a['received'] / max(1, a['sent']):.2f} %")
+    top = max(rates)
+    for kind in ("raw", "aggregator"):
+        above = " (the highest rate tried; the limit may be higher)" if best[kind] == top else ""
+        print(f"{kind}: sustained without loss up to {best[kind]} samples/s{above}")
+    ratio = 100 * best["aggregator"] / best["raw"] if best["raw"] else float("nan")
+    verdict = "meets" if ratio >= RATIO_TARGET else "does NOT meet"
+    bound = " (an upper bound: raw was not pushed to its limit)" if best["raw"] == top else ""
+    print(f"aggregator/raw sustained rate: {ratio:.0f} %{bound}: {verdict} the >= {RATIO_TARGET:g} % target")
+    print()
+    print(f"capacity: the publisher unpaced for {duration:g} s (BLOCK congestion control: a slow consumer slows it):")
+    print()
+    crows = []
+    for kind, r in capacity.items():
+        busy = r["elapsed"] + r["drain"]
+        crows.append((kind, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
+                      f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"],
+                      r["depth"] if kind != "raw" else "-", f"{r['drain']:.2f}", f"{r['received'] / busy:.0f}"))
+    print(table(("consumer", "sent", "achieved send /s", "processed", "processed/sent", "queue drops",
+                 "max queue depth", "backlog after last send (s)", "processed /s (send time + backlog)"), crows))
+    cap_ratio = 100 * (capacity["aggregator"]["received"] / (capacity["aggregator"]["elapsed"]
+                                                              + capacity["aggregator"]["drain"])) / max(
+        1e-9, capacity["raw"]["received"] / (capacity["raw"]["elapsed"] + capacity["raw"]["drain"]))
+    verdict = "meets" if cap_ratio >= RATIO_TARGET else "does NOT meet"
+    print(f"aggregator/raw processing rate, unpaced: {cap_ratio:.0f} %: {verdict} the >= {RATIO_TARGET:g} % target")
+    print(f"log records (CLI format, INFO, written to /dev/null): {log_counts}")
+    print()
+    print("aggregator RSS (VmRSS of this process; the aggregator, its session and nothing else running):")
+    print()
+    base = rss[0][2]
+    rrows = []
+    prev = base
+    for label, n_open, value in rss:
+        if n_open < 0:
+            rrows.append((label, "", "", "", ""))
+            continue
+        rrows.append((label, n_open, f"{value / 2**20:.1f}", f"{(value - base) / 2**20:+.1f}",
+                      f"{(value - prev) / RSS_EPISODES / 1024:.0f}" if value != base and "+" in label else ""))
+        prev = value
+    print(table(("state", "open episodes", "RSS (MiB)", "vs 0 open (MiB)", "KiB per added episode"), rrows))
+    if args.profile:
+        print()
+        profile_handle()
+    print(f"total wall time {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
