@@ -107,13 +107,18 @@ class EpisodeBuilder:
         if self.is_late(msg.t):
             self.late += 1
             return False
+        # kept as plain tuples, not pydantic objects: an open episode holds every sample until it closes
+        # (about 7x less memory; the raw bytes are in the MCAP anyway)
         if stream == "robot":
-            self.robot_samples.insert(msg.t, msg)
+            shape = msg.shape.model_dump() if msg.shape is not None else None
+            self.robot_samples.insert(msg.t, (msg.x, msg.y, msg.angle, msg.speed_x, msg.speed_y, msg.speed_a,
+                                              shape, msg.drive))
             self.newest = max(self.newest, msg.t)
         elif stream == "humans":
-            self.humans.insert(msg.t, msg)
+            self.humans.insert(msg.t, tuple((p.id, p.x, p.y, p.angle, p.keypoints) for p in msg.people))
         elif stream == "objects":
-            self.objects.insert(msg.t, msg)
+            self.objects.insert(msg.t, tuple((o.id, o.type, o.x, o.y, o.angle, o.shape.type, o.shape.width,
+                                              o.shape.length) for o in msg.objects))
         return True
 
     @property
@@ -127,35 +132,37 @@ class EpisodeBuilder:
     def frames(self) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
         times, items = self.robot_samples.times, self.robot_samples.items
-        shape = DEFAULT_SHAPE
+        shape = DEFAULT_SHAPE.model_dump()
         for k, (t, r) in enumerate(zip(times, items, strict=True)):
-            if r.shape is not None:
-                shape = r.shape
+            x, y, angle, vx, vy, va, r_shape, drive = r
+            if r_shape is not None:
+                shape = r_shape
             if k + 1 < len(times) and times[k + 1] == t:
                 continue  # same timestamp: keep the sample received last
             task = self.tasks.latest_at(t) or self.first_task
             goal: dict[str, Any]
             if task is None:
-                goal = {"type": "go-to", "human": None, "x": r.x, "y": r.y, "angle": r.angle,
+                goal = {"type": "go-to", "human": None, "x": x, "y": y, "angle": angle,
                         "pos_threshold": 0.0, "angle_threshold": 0.0}
             else:
                 goal = {"type": task.type, "human": task.human, "x": task.x, "y": task.y, "angle": task.angle,
                         "pos_threshold": task.pos_threshold, "angle_threshold": task.angle_threshold}
-            robot = {"x": r.x, "y": r.y, "angle": r.angle, "speed_x": r.speed_x, "speed_y": r.speed_y,
-                     "speed_a": r.speed_a, "shape": shape.model_dump()}
-            if r.drive:
-                robot["drive"] = r.drive
-            out.append({"timestamp": t, "robot": robot, "goal": goal,
-                        "people": self._held(self.humans, t, "people"),
-                        "objects": self._held(self.objects, t, "objects")})
+            robot = {"x": x, "y": y, "angle": angle, "speed_x": vx, "speed_y": vy, "speed_a": va,
+                     "shape": dict(shape)}
+            if drive:
+                robot["drive"] = drive
+            people = [_person(p) for p in self._held(self.humans, t)]
+            objects = [{"id": i, "type": kind, "x": ox, "y": oy, "angle": oa,
+                        "shape": {"type": st, "width": w, "length": ln}}
+                       for i, kind, ox, oy, oa, st, w, ln in self._held(self.objects, t)]
+            out.append({"timestamp": t, "robot": robot, "goal": goal, "people": people, "objects": objects})
         return out
 
-    def _held(self, series: _Series, t: float, attr: str) -> list[dict[str, Any]]:
+    def _held(self, series: _Series, t: float) -> tuple[Any, ...]:
         t_s = series.time_at(t)
         if t_s is None or t - t_s > self.rules.staleness:
-            return []
-        sample = series.latest_at(t)
-        return [p.model_dump(exclude_none=True) for p in getattr(sample, attr)]
+            return ()
+        return series.latest_at(t)
 
     def trajectory(self, reason: str, aggregator: str) -> dict[str, Any]:
         env = self.env
@@ -176,6 +183,14 @@ class EpisodeBuilder:
         if task is not None and task.context_values is not None:
             traj["context_values"] = list(task.context_values)
         return traj
+
+
+def _person(p: tuple[Any, ...]) -> dict[str, Any]:
+    pid, x, y, angle, keypoints = p
+    d: dict[str, Any] = {"id": pid, "x": x, "y": y, "angle": angle}
+    if keypoints is not None:
+        d["keypoints"] = [list(k) for k in keypoints]
+    return d
 
 
 def same_task(a: Task | None, b: Task) -> bool:
