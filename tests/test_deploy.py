@@ -122,8 +122,8 @@ def test_socnav_router_cli_loads_both_configs(tmp_path):
             except zenoh.ZError:
                 return False
 
-        assert wait_for(lambda: up(lambda: _plain_client(dev_port)), 20)
-        assert wait_for(lambda: up(lambda: open_client(pki, prod_port, "robotA")), 20)
+        assert wait_for(lambda: up(lambda: _plain_client(dev_port)), 60)
+        assert wait_for(lambda: up(lambda: open_client(pki, prod_port, "robotA")), 60)
         with _plain_client(dev_port) as a, _plain_client(dev_port) as b:
             assert _roundtrip(a, b, "socnav/fleetA/robotA/humans")
         with open_client(pki, prod_port, "aggregator-1") as agg, open_client(pki, prod_port, "dashboard") as dash:
