@@ -57,7 +57,7 @@ HUMANS_FMT = '{"v":1,"t":%.4f,"seq":%d,"people":[%s]}'
 
 # ----------------------------------------------------------------------------- publisher process
 
-def _publisher(endpoint: str, conn: Any) -> None:
+def _publisher(endpoint: str, conn: Any, advanced: bool = True) -> None:
     from socnav_stream.producer import Producer
 
     session = open_session(mode="client", connect=[endpoint])
@@ -67,7 +67,7 @@ def _publisher(endpoint: str, conn: Any) -> None:
 
     def prod(name: str) -> Producer:
         if name not in producers:
-            producers[name] = Producer(session, FLEET, name)
+            producers[name] = Producer(session, FLEET, name, advanced=advanced)
             clock[name] = 1000.0
         return producers[name]
 
@@ -138,10 +138,10 @@ def _publisher(endpoint: str, conn: Any) -> None:
 
 
 class Publisher:
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, advanced: bool = True) -> None:
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_publisher, args=(endpoint, child), daemon=True)
+        self.proc = ctx.Process(target=_publisher, args=(endpoint, child, advanced), daemon=True)
         self.proc.start()
         assert self._answer(60, "start") == "ready"
 
@@ -362,10 +362,41 @@ def profile_handle(n: int = 20000) -> None:
     print(text[text.find("ncalls"):].rstrip().replace(str(BENCH.parent) + "/", "").replace(site, ""))
 
 
+def publisher_cost(session: Any, endpoint: str, names: list[str], duration: float, root: Path,
+                   rounds: int = 2) -> None:
+    """Unpaced ingest with plain vs `zenoh.ext` advanced publishers (cache, miss detection, heartbeat,
+    publisher detection): raw subscriber and aggregator throughput, best of `rounds` alternating runs."""
+    best: dict[tuple[str, str], float] = {}
+    for k in range(rounds):
+        for advanced in (False, True):
+            pub = Publisher(endpoint, advanced=advanced)
+            try:
+                time.sleep(0.5)
+                label = "advanced" if advanced else "plain"
+                for kind in ("raw", "aggregator"):
+                    r = (run_raw(session, pub, names, None, duration) if kind == "raw" else
+                         run_aggregator(session, pub, names, None, duration, root / f"cost-{label}-{k}"))
+                    rate = r["received"] / (r["elapsed"] + r["drain"])
+                    best[(kind, label)] = max(best.get((kind, label), 0.0), rate)
+            finally:
+                pub.close()
+    rows = []
+    for kind in ("raw", "aggregator"):
+        plain, adv = best[(kind, "plain")], best[(kind, "advanced")]
+        cost = 100 * (1 - adv / plain) if plain else float("nan")
+        rows.append((kind, f"{plain:.0f}", f"{adv:.0f}", f"{cost:+.1f} %", "yes" if cost <= 15 else "NO"))
+    print(f"advanced vs plain publishers, unpaced {duration:g} s, {len(names)} robots, best of {rounds} "
+          "(processed /s over send time + backlog):")
+    print()
+    print(table(("consumer", "plain publishers /s", "advanced publishers /s", "cost", "<= 15 %"), rows))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 rates, 2 s steps (< 60 s)")
     parser.add_argument("--profile", action="store_true", help="also cProfile Aggregator.handle_sample offline")
+    parser.add_argument("--publisher-cost", action="store_true",
+                        help="only compare plain and advanced (zenoh.ext) publishers, unpaced")
     args = parser.parse_args()
     start = time.perf_counter()
     from importlib.metadata import version
@@ -381,8 +412,14 @@ def main() -> int:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     session = open_session(listen=[endpoint])
-    pub = Publisher(endpoint)
     names = [f"r{i:02d}" for i in range(ROBOTS)]
+    if args.publisher_cost:
+        with tempfile.TemporaryDirectory(prefix="socnav-ingest-") as root:
+            publisher_cost(session, endpoint, names, duration, Path(root))
+        session.close()
+        print(f"total wall time {time.perf_counter() - start:.1f} s")
+        return 0
+    pub = Publisher(endpoint)
     print(f"topology: this process = listening peer on {endpoint} (consumer); 1 publisher process = client "
           f"session, {ROBOTS} Producers (BLOCK, reliable), raw puts of RobotSample JSON (~150 B), round-robin; "
           f"{duration:g} s per step")

@@ -96,7 +96,7 @@ def _server(role: str, endpoint: str, archive: str, model: str, conn: Any) -> No
             if agg is not None:
                 depths["aggregator"].append(agg.queue.qsize())
             if worker is not None:
-                depths["worker"].append(worker.queue.qsize())
+                depths["worker"].append(worker.queue_depth())
 
     threading.Thread(target=watch, daemon=True).start()
     cpu0 = time.process_time()
@@ -304,7 +304,7 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
     """The close -> score path stage by stage on one thread, nothing else running: (stage, p50 ms, max ms)."""
     from socnav_stream.aggregator.assembly import Rules
     from socnav_stream.aggregator.core import Aggregator
-    from socnav_stream.archive import record_score
+    from socnav_stream.archive import Layout, ScoreStore
     from socnav_stream.sn26 import Scorer
     from socnav_stream.spec.reading import read_trajectory
     from socnav_stream.wire import (
@@ -378,8 +378,11 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
                               steps=res.steps, context=res.context.as_dict(),
                               metrics={k: v for k, v in res.metrics.items() if v == v and abs(v) != float("inf")})
             timed("worker: encode(ScoreResult)", lambda out=out: encode(out))
-            timed("aggregator, on the score: record_score (score file + MCAP rewrite with the score metadata)",
-                  lambda msg=msg, out=out: record_score(Path(msg.archive.trajectory), out.model_dump(mode="json")))
+            layout = Layout(root)
+            ref = layout.parse(msg.archive.trajectory)
+            assert ref is not None
+            timed("aggregator, on the score: ScoreStore.record (score record only; the MCAP is final)",
+                  lambda ref=ref, out=out, layout=layout: ScoreStore(layout).record(ref, out.model_dump(mode="json")))
             blob = os.urandom(len(payload))
 
             def write_fsync(blob: bytes = blob, root: str = root) -> None:

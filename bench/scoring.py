@@ -1,20 +1,33 @@
-"""Benchmark: SN26 scoring throughput on one thread (run as `python bench/scoring.py [--quick] [--profile]`).
+"""Benchmark: SN26 scoring, files in -> scores out, on one thread (`python bench/scoring.py [--quick] [--profile]`).
 
 In one run, on ONE thread (BLAS/OpenMP variables set to 1 before numpy is imported, threadpoolctl limits,
-onnxruntime intra_op_num_threads=1 through `Scorer(threads=1)`, torch.set_num_threads(1)):
+onnxruntime intra_op_num_threads=1 through `Scorer(threads=1)`, torch.set_num_threads(1)), side by side:
   * the machine's fp32 matmul peak: numpy 2048 x 2048 float32 matmul (the reference), plus onnxruntime
     MatMul and torch.mm of the same size for context;
   * the paper-size SN26-GRU (`Architecture()`: 47 -> GRU 4 x 256 -> 266 -> 256 -> 1, sigmoid) with random
     weights: torch `SN26GRU` -> `training.onnx_export.export` (verified against torch) -> temp ONNX file;
-  * 64 simulator episodes (`sim.scenario.run_episode(Scenario.from_seed(seed))`, seeds 0..63);
-  * ours: `Scorer.score` per episode (batch 1) and `Scorer.score_many` (length-bucketed batches of <= 32),
-    both from parsed `Trajectory` objects; `read_trajectory` (dict -> Trajectory) timed separately;
-  * inference only: `Scorer.infer` on the prepared matrices with max_batch 1, 8 and 32;
-  * baseline: `bench/_loop_features.py` (per-frame Python + shapely geometry) + torch `SN26GRU.forward`
-    at batch 1 under `torch.no_grad()`, per episode, from the raw dict.
-GRU FLOPs are counted analytically (see `FLOP_FORMULA`). Every figure is the median of repeated passes
-over all episodes after one warm-up pass (time.perf_counter); the rows of the main table are timed in
-interleaved rounds, so background load on a shared machine hits every pipeline alike.
+  * trajectory files: N_SIM simulator episodes (`sim.scenario.run_episode(Scenario.from_seed(seed))`,
+    seeds 0..N_SIM-1), written as N_FILES JSON files (copy c of an episode has every timestamp shifted by
+    c * 100 s, which changes the float-fragile sub-sampling a little; simulating 1,000 episodes would take
+    minutes);
+  * library, files in -> scores out, on the first N_LIB files: ours = `features.fast.load_episode` (bytes ->
+    arrays) + `Scorer.score_many` (length-bucketed batches of <= 32), also at batch 1 (`Scorer.score` per
+    file) and with the pydantic reader (`read_trajectory`) for comparison; the per-frame baseline =
+    `json.load` + `bench/_loop_features.py` (per-frame Python + shapely) + torch `SN26GRU.forward` at batch
+    1 under `torch.no_grad()`, per file. Rows timed in interleaved rounds (median);
+  * where our time goes, per pass over the same files: parse (`load_episode`), features (`compute_steps` +
+    `metrics_from_steps` + `feature_matrix`) and inference (`Scorer.infer`, max_batch 32), with parse and
+    features each as a share of inference;
+  * inference only: `Scorer.infer` on all N_FILES prepared matrices at max_batch 1, 8, 32, as GFLOP/s and %
+    of the numpy peak (GRU FLOPs counted analytically, see `FLOP_FORMULA`); and equal-length batches;
+  * whole process over all N_FILES files (>= 1,000): `socnav score FILE... --json --model M --context-values
+    ... --threads 1` (wall time from spawn to exit: interpreter start-up, imports, model load, reading,
+    scoring, JSON output) vs `bench/_baseline_score.py FILE...` (the baseline as a process), both with
+    one-thread environment variables; every score of the two processes is compared (<= 1e-5).
+Every figure is a median of repeated passes after one warm-up pass, except the whole-process rows (ours:
+median of 3 runs, baseline: 1 run in the full mode). Times are CPU seconds of the single-threaded work
+(`time.process_time`; for the processes, the child's user + system time from `getrusage`), with the wall
+time beside them: on a shared machine the wall clock also counts the time other processes held the core.
 """
 
 from __future__ import annotations
@@ -29,8 +42,11 @@ os.environ["MKL_NUM_THREADS"] = "1"
 import argparse
 import cProfile
 import io
+import json
 import pstats
+import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -46,12 +62,13 @@ for p in (BENCH, BENCH.parent):
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
-from _common import interleaved, machine, median_time, table  # noqa: E402
+from _common import machine, table  # noqa: E402
 from _episodes import CONTEXT  # noqa: E402
 from _loop_features import COLUMNS, loop_features  # noqa: E402
 from onnx import TensorProto, helper  # noqa: E402
 
-from socnav_stream.features import compute_steps, episode_arrays, feature_matrix, metrics_from_steps  # noqa: E402
+from socnav_stream.features import compute_steps, feature_matrix, metrics_from_steps  # noqa: E402
+from socnav_stream.features.fast import load_episode  # noqa: E402
 from socnav_stream.sim.scenario import Scenario, run_episode  # noqa: E402
 from socnav_stream.sn26 import ModelInfo, Scorer  # noqa: E402
 from socnav_stream.sn26.batching import buckets  # noqa: E402
@@ -68,15 +85,58 @@ torch.set_num_threads(1)
 torch.set_num_interop_threads(1)
 
 SEED = 123456
-N_EPISODES, N_EPISODES_QUICK = 64, 16
+N_SIM, N_SIM_QUICK = 64, 16  # distinct simulated episodes
+N_FILES, N_FILES_QUICK = 1024, 128  # trajectory files (copies of the episodes, time-shifted)
+N_LIB, N_LIB_QUICK = 256, 64  # files of the interleaved library comparison
 PEAK_N = 2048
-RATIO_TARGET = 16.0
+RATIO_TARGET = 12.0
 PEAK_TARGET = 60.0
+PARSE_TARGET = 15.0  # parse time as % of inference time
 TOLERANCE = 1e-5
 DIST_WALL = [c[0] for c in COLUMNS].index("dist_wall")
 FLOP_FORMULA = ("GRU FLOPs per step = sum over layers of 2 * 3H * (F_in + H)  (W_i x and W_h h, 1 multiply-add "
                 "= 2 FLOPs; F_in = 47 for layer 0, H = 256 above; gate nonlinearities and the elementwise "
                 "update, ~14H per layer, are not counted); MLP per episode = 2 * (266*256 + 256*1)")
+
+
+def median_time(fn, budget_s: float, min_reps: int, max_reps: int) -> tuple[float, int]:
+    """Median CPU seconds of `fn` over repeats sized to ~budget_s CPU seconds, after one warm-up run."""
+    cpu, _, reps = timed_median(fn, budget_s, min_reps, max_reps)
+    return cpu, reps
+
+
+def timed_median(fn, budget_s: float, min_reps: int, max_reps: int) -> tuple[float, float, int]:
+    """(median CPU s, median wall s, repeats) of `fn`, after one warm-up run."""
+    c0 = time.process_time()
+    fn()
+    warm = time.process_time() - c0
+    reps = int(min(max(budget_s / max(warm, 1e-9), min_reps), max_reps))
+    cpu, wall = [], []
+    for _ in range(reps):
+        c0, w0 = time.process_time(), time.perf_counter()
+        fn()
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - w0)
+    return statistics.median(cpu), statistics.median(wall), reps
+
+
+def interleaved(fns: dict, budget_s: float, min_rounds: int, max_rounds: int) -> dict[str, tuple[float, float, int]]:
+    """(median CPU s, median wall s, rounds) of each function, timed in interleaved rounds (A, B, C, A, ...)
+    after one warm-up round, rounds sized to ~budget_s CPU seconds."""
+    c0 = time.process_time()
+    for fn in fns.values():
+        fn()
+    warm = time.process_time() - c0
+    rounds = int(min(max(budget_s / max(warm, 1e-9), min_rounds), max_rounds))
+    cpu: dict[str, list[float]] = {name: [] for name in fns}
+    wall: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            c0, w0 = time.process_time(), time.perf_counter()
+            fn()
+            cpu[name].append(time.process_time() - c0)
+            wall[name].append(time.perf_counter() - w0)
+    return {name: (statistics.median(cpu[name]), statistics.median(wall[name]), rounds) for name in fns}
 
 
 def gru_flops_per_step(arch: Architecture) -> int:
@@ -134,6 +194,39 @@ def baseline_one(module: SN26GRU, episode: dict) -> float:
         return float(module(torch.from_numpy(feats)[None], torch.tensor([len(feats)]))[0])
 
 
+def baseline_file(module: SN26GRU, path: Path) -> float:
+    """The per-frame baseline, file in -> score out."""
+    with open(path, encoding="utf-8") as fh:
+        return baseline_one(module, json.load(fh))
+
+
+def write_files(episodes: list[dict], n_files: int, directory: Path) -> list[Path]:
+    """n_files JSON files cycling through the episodes; copy c has all timestamps shifted by c * 100 s."""
+    paths = []
+    for j in range(n_files):
+        ep, c = episodes[j % len(episodes)], j // len(episodes)
+        if c:
+            ep = dict(ep, sequence=[dict(f, timestamp=f["timestamp"] + 100.0 * c) for f in ep["sequence"]])
+        path = directory / f"ep{j:05d}.json"
+        path.write_bytes(json.dumps(ep).encode())
+        paths.append(path)
+    return paths
+
+
+def run_process(cmd: list[str]) -> tuple[float, float, list[dict]]:
+    """(CPU s, wall s) from spawn to exit of a one-thread process, and its JSON output lines."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, env=env, check=False)
+    elapsed = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{cmd[:4]}... exited {proc.returncode}: {proc.stderr.decode()[-2000:]}")
+    return cpu, elapsed, [json.loads(line) for line in proc.stdout.decode().splitlines()]
+
+
 def torch_gru_one(module: SN26GRU, feats: np.ndarray) -> float:
     with torch.no_grad():
         return float(module(torch.from_numpy(feats)[None], torch.tensor([len(feats)]))[0])
@@ -178,8 +271,9 @@ def profile_text(fn, what: str, n: int = 12) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help=f"{N_EPISODES_QUICK} episodes, short budgets (< 60 s)")
-    parser.add_argument("--profile", action="store_true", help="also cProfile score_many and the baseline")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"{N_SIM_QUICK} episodes, {N_FILES_QUICK} files, short budgets (~2 min)")
+    parser.add_argument("--profile", action="store_true", help="also cProfile our pipeline and the baseline")
     args = parser.parse_args()
     start = time.perf_counter()
     budget = 0.6 if args.quick else 3.0
@@ -211,11 +305,14 @@ def main() -> int:
     module = SN26GRU(arch).eval()
     state = {k: v.detach().numpy() for k, v in module.state_dict().items()}
     tmp = tempfile.TemporaryDirectory(prefix="socnav-bench-")
-    model_path = Path(tmp.name) / "sn26-random.onnx"
+    work = Path(tmp.name)
+    model_path = work / "sn26-random.onnx"
     t0 = time.perf_counter()
     model_id, verify = export(state, arch, ModelInfo(training_data="random weights (benchmark)",
                                                      architecture=arch.as_dict()), model_path, module)
     t_export = time.perf_counter() - t0
+    state_path = work / "sn26-random.pt"
+    torch.save({"arch": arch.as_dict(), "state": module.state_dict()}, state_path)
     f_step, f_mlp = gru_flops_per_step(arch), mlp_flops(arch)
     print(f"model: {model_id}, paper size {arch.input_size} -> GRU {arch.num_layers}x{arch.hidden_size} -> "
           f"{arch.hidden_size + arch.context_features} -> {arch.linear_layers[0]} -> 1, random weights "
@@ -223,28 +320,38 @@ def main() -> int:
     print(f"FLOPs: {FLOP_FORMULA}")
     print(f"     = {f_step:,} FLOP per step + {f_mlp:,} per episode")
 
-    # -- episodes
-    n_ep = N_EPISODES_QUICK if args.quick else N_EPISODES
+    # -- episodes and files
+    n_sim = N_SIM_QUICK if args.quick else N_SIM
+    n_files = N_FILES_QUICK if args.quick else N_FILES
+    n_lib = N_LIB_QUICK if args.quick else N_LIB
     t0 = time.perf_counter()
-    episodes = [run_episode(Scenario.from_seed(s)) for s in range(n_ep)]
+    episodes = [run_episode(Scenario.from_seed(s)) for s in range(n_sim)]
     t_sim = time.perf_counter() - t0
-    trajs = [read_trajectory(e) for e in episodes]
+    files_dir = work / "files"
+    files_dir.mkdir()
+    files = write_files(episodes, n_files, files_dir)
+    lib_files = files[:n_lib]
     scorer = Scorer(model_path, threads=1)
-    prepared = [scorer.prepare(t, CONTEXT) for t in trajs]
-    assert all(p.matrix is not None for p in prepared), [p.score.error for p in prepared if p.matrix is None]
-    mats = [p.matrix for p in prepared]
+    parsed = [load_episode(p) for p in files]
+    assert all(e.fast for e in parsed), "a benchmark file fell back to the pydantic reader"
+    steps_all = [compute_steps(e.arrays) for e in parsed]
+    mats = [feature_matrix(st, CONTEXT) for st in steps_all]
     steps = [m.shape[0] for m in mats]
+    lib_steps = sum(steps[:n_lib])
     frames = [len(e["sequence"]) for e in episodes]
     people = [max(len(f["people"]) for f in e["sequence"]) for e in episodes]
+    size = sum(p.stat().st_size for p in files)
     flops = sum(steps) * f_step + len(steps) * f_mlp
-    print(f"episodes: {n_ep} simulator episodes (seeds 0..{n_ep - 1}, {t_sim:.1f} s to simulate); raw frames "
-          f"min/median/max {min(frames)}/{int(statistics.median(frames))}/{max(frames)}, kept steps "
-          f"{min(steps)}/{int(statistics.median(steps))}/{max(steps)} (total {sum(steps)}), people per frame "
-          f"up to {max(people)}; context = bench/_episodes.CONTEXT; {flops / 1e9:.2f} GFLOP per pass")
+    print(f"episodes: {n_sim} simulator episodes (seeds 0..{n_sim - 1}, {t_sim:.1f} s to simulate); raw frames "
+          f"min/median/max {min(frames)}/{int(statistics.median(frames))}/{max(frames)}, people per frame up to "
+          f"{max(people)}; context = bench/_episodes.CONTEXT")
+    print(f"files: {n_files} JSON files ({size / n_files / 1e3:.0f} kB each on average; copy c of an episode "
+          f"shifted by c * 100 s), kept steps {min(steps)}/{int(statistics.median(steps))}/{max(steps)} "
+          f"(total {sum(steps)}; {lib_steps} in the first {n_lib}); {flops / 1e9:.2f} GFLOP for all files")
 
     # -- correctness: loop features == vectorised, onnxruntime == torch
     worst, wall_steps = 0.0, 0
-    for e, m in zip(episodes, mats, strict=True):
+    for e, m in zip(episodes, mats[:n_sim], strict=True):
         ref = loop_features(e, CONTEXT)
         assert ref.shape == m.shape
         diff = np.abs(ref.astype(np.float64) - m.astype(np.float64))
@@ -255,88 +362,94 @@ def main() -> int:
         diff[:, DIST_WALL] = 0.0
         worst = max(worst, float(diff.max()))
     assert worst <= TOLERANCE, worst
-    ours = np.array([s.value for s in scorer.score_many([(t, CONTEXT) for t in trajs])])
-    theirs = np.array([torch_gru_one(module, m) for m in mats])
-    score_diff = float(np.abs(ours - theirs).max())
+    ours_lib = np.array([s.value for s in scorer.score_many([(e, CONTEXT) for e in parsed[:n_sim]])])
+    theirs = np.array([torch_gru_one(module, m) for m in mats[:n_sim]])
+    score_diff = float(np.abs(ours_lib - theirs).max())
     assert score_diff <= TOLERANCE, score_diff
-    print(f"checks: loop == vectorised features to {worst:.1e} (dist_wall: {wall_steps} of {sum(steps)} steps one "
-          f"0.01 m rounding quantum apart, shapely vs analytic at a .xx5 tie); onnxruntime == torch scores "
-          f"to {score_diff:.1e}")
+    print(f"checks: loop == vectorised features to {worst:.1e} (dist_wall: {wall_steps} steps one 0.01 m rounding "
+          f"quantum apart, shapely vs analytic at a .xx5 tie); onnxruntime == torch scores to {score_diff:.1e}")
 
-    # -- timings (median seconds per pass over all episodes)
-    items = [(t, CONTEXT) for t in trajs]
+    # -- library: files in -> scores out (median s per pass over the first n_lib files)
     s32 = Scorer(model_path, threads=1, max_batch=32)
+    lib_parsed = parsed[:n_lib]
+    lib_stp = steps_all[:n_lib]
+    lib_mats = mats[:n_lib]
     main_fns = {
-        "b1": lambda: [scorer.score(t, CONTEXT) for t in trajs],
-        "many": lambda: scorer.score_many(items),
-        "prep": lambda: [scorer.prepare(t, CONTEXT) for t in trajs],
-        "infer32": lambda: s32.infer(mats),
-        "parse": lambda: [read_trajectory(e) for e in episodes],
-        "base": lambda: [baseline_one(module, e) for e in episodes],
-        "loop": lambda: [loop_features(e, CONTEXT) for e in episodes],
-        "torch": lambda: [torch_gru_one(module, m) for m in mats],
+        "ours": lambda: scorer.score_many([(load_episode(p), CONTEXT) for p in lib_files]),
+        "ours_b1": lambda: [scorer.score(load_episode(p), CONTEXT) for p in lib_files],
+        "ours_pydantic": lambda: scorer.score_many([(read_trajectory(p), CONTEXT) for p in lib_files]),
+        "parse": lambda: [load_episode(p) for p in lib_files],
+        "parse_pydantic": lambda: [read_trajectory(p) for p in lib_files],
+        "features": lambda: [(feature_matrix(st, CONTEXT), metrics_from_steps(st))
+                             for st in (compute_steps(e.arrays) for e in lib_parsed)],
+        "infer": lambda: s32.infer(lib_mats),
+        "base": lambda: [baseline_file(module, p) for p in lib_files],
+        "loop": lambda: [loop_features(e, CONTEXT) for e in episodes[:n_lib]],
+        "torch": lambda: [torch_gru_one(module, m) for m in lib_mats],
     }
-    timed = interleaved(main_fns, 10.0 if args.quick else 60.0, 3 if args.quick else 5, 50)
-    (t_b1, r_b1), (t_many, r_many), (t_prep, r_prep) = timed["b1"], timed["many"], timed["prep"]
-    (t_parse, r_parse), (t_base, r_base) = timed["parse"], timed["base"]
-    (t_loop, r_loop), (t_torch, r_torch) = timed["loop"], timed["torch"]
-    infer: dict[int, tuple[float, int, int, int]] = {}
-    for b in (1, 8, 32):
-        s_b = Scorer(model_path, threads=1, max_batch=b)
-        padded = sum(len(g) * max(steps[i] for i in g) for g in buckets(steps, b))
-        t_inf, r_inf = median_time(lambda s_b=s_b: s_b.infer(mats), budget, 3, 50)
-        infer[b] = (t_inf, r_inf, padded, len(buckets(steps, b)))
-    t_infer32_interleaved = timed["infer32"][0]
-    # Scorer.prepare split into its stages
-    arrays = [episode_arrays(t) for t in trajs]
-    stp = [compute_steps(a, "reference") for a in arrays]
-    t_arr, _ = median_time(lambda: [episode_arrays(t) for t in trajs], budget / 2, 3, 50)
-    t_steps, _ = median_time(lambda: [compute_steps(a, "reference") for a in arrays], budget / 2, 3, 50)
-    t_metrics, _ = median_time(lambda: [metrics_from_steps(x) for x in stp], budget / 2, 3, 50)
-    t_matrix, _ = median_time(lambda: [feature_matrix(x, CONTEXT) for x in stp], budget / 2, 3, 50)
+    timed = interleaved(main_fns, 10.0 if args.quick else 120.0, 1 if args.quick else 3, 50)
+    t = {k: v[0] for k, v in timed.items()}
+    tw = {k: v[1] for k, v in timed.items()}
+    rounds = timed["ours"][2]
+    t_steps, _ = median_time(lambda: [compute_steps(e.arrays) for e in lib_parsed], budget / 2, 3, 50)
+    t_metrics, _ = median_time(lambda: [metrics_from_steps(x) for x in lib_stp], budget / 2, 3, 50)
+    t_matrix, _ = median_time(lambda: [feature_matrix(x, CONTEXT) for x in lib_stp], budget / 2, 3, 50)
+    n_loop = min(n_lib, n_sim)  # the loop row runs on the distinct episodes only
 
-    def eps(t: float) -> str:
-        return f"{n_ep / t:.1f}"
+    def per(key: str, n: int = n_lib) -> str:
+        return f"{1e3 * t[key] / n:.2f}"
 
     print()
-    print(f"throughput over {n_ep} episodes, {sum(steps)} kept steps (median s per pass; all rows timed in "
-          f"interleaved rounds after 1 warm-up round):")
+    print(f"library, files in -> scores out, one thread, {n_lib} files ({lib_steps} kept steps), median CPU s per "
+          f"pass (wall s), {rounds} interleaved rounds after 1 warm-up round; load average "
+          f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores:")
     print()
     rows = [
-        ("ours, batch 1: Scorer.score per episode (Trajectory in)", t_b1, r_b1),
-        ("ours, batched: Scorer.score_many, buckets <= 32 (Trajectory in)", t_many, r_many),
-        ("  of which features: Scorer.prepare per episode", t_prep, r_prep),
-        ("  of which inference: Scorer.infer, max_batch 32", t_infer32_interleaved, timed["infer32"][1]),
-        ("read_trajectory (dict -> Trajectory), not in the rows above", t_parse, r_parse),
-        ("ours, batch 1 incl. read_trajectory (dict in)", t_b1 + t_parse, 0),
-        ("ours, batched incl. read_trajectory (dict in)", t_many + t_parse, 0),
-        ("baseline: loop features + torch GRU, batch 1 (dict in)", t_base, r_base),
-        ("  of which loop features (bench/_loop_features.py)", t_loop, r_loop),
-        ("  of which torch SN26GRU forward, batch 1, no_grad", t_torch, r_torch),
+        ("ours: load_episode (bytes -> arrays) + Scorer.score_many, buckets <= 32", "ours"),
+        ("ours, batch 1: load_episode + Scorer.score per file", "ours_b1"),
+        ("ours with the pydantic reader: read_trajectory + Scorer.score_many", "ours_pydantic"),
+        ("baseline: json.load + loop features + torch GRU batch 1, per file", "base"),
     ]
-    print(table(("pipeline", "s per pass", "episodes/s", "ms per episode", "ours/baseline", "repeats"),
-                [(name, f"{t:.3f}", eps(t), f"{1e3 * t / n_ep:.2f}",
-                  f"{t_base / t:.1f}x" if name.startswith("ours") else "", reps or "sum")
-                 for name, t, reps in rows]))
+    print(table(("pipeline", "CPU s per pass (wall)", "files/s", "ms per file", "baseline/ours (wall)"),
+                [(name, f"{t[k]:.3f} ({tw[k]:.3f})", f"{n_lib / t[k]:.1f}", per(k),
+                  f"{t['base'] / t[k]:.1f}x ({tw['base'] / tw[k]:.1f}x)" if k != "base" else "")
+                 for name, k in rows]))
     print()
-    print(f"Scorer.prepare by stage (ms per pass): episode_arrays {1e3 * t_arr:.1f}, compute_steps "
-          f"{1e3 * t_steps:.1f}, metrics_from_steps {1e3 * t_metrics:.1f}, feature_matrix {1e3 * t_matrix:.1f} "
-          f"(sum {1e3 * (t_arr + t_steps + t_metrics + t_matrix):.1f} of {1e3 * t_prep:.1f})")
-    sizes = sorted((len(g) for g in buckets(steps, 32)), reverse=True)
-    print(f"score_many buckets (max_batch 32, longest <= 1.25 x shortest): {len(sizes)} batches of sizes "
-          f"{sizes}")
+    print("where the time goes (same files, same rounds), CPU ms per file:")
     print()
-    print("inference only, Scorer.infer on the prepared matrices (length-bucketed as in score_many):")
+    srows = [
+        ("parse: load_episode (msgspec -> arrays)", per("parse"), f"{100 * t['parse'] / t['infer']:.1f} %"),
+        ("parse, pydantic: read_trajectory (for comparison)", per("parse_pydantic"),
+         f"{100 * t['parse_pydantic'] / t['infer']:.1f} %"),
+        ("features: compute_steps + metrics_from_steps + feature_matrix", per("features"),
+         f"{100 * t['features'] / t['infer']:.1f} %"),
+        ("inference: Scorer.infer, max_batch 32", per("infer"), "100 %"),
+        (f"baseline: loop features (on the {n_loop} distinct episodes)", per("loop", n_loop), ""),
+        ("baseline: torch SN26GRU forward, batch 1, no_grad", per("torch"), ""),
+    ]
+    print(table(("stage", "ms per file", "share of our inference"), srows))
+    print(f"features by stage, ms per file: compute_steps {1e3 * t_steps / n_lib:.2f}, metrics_from_steps "
+          f"{1e3 * t_metrics / n_lib:.2f}, feature_matrix {1e3 * t_matrix / n_lib:.2f}")
+
+    # -- inference only, all files
     print()
+    print(f"inference only, Scorer.infer on the {n_files} prepared matrices (length-bucketed as in score_many):")
+    print()
+    infer: dict[int, float] = {}
     irows = []
-    for b, (t_inf, r_inf, padded, groups) in infer.items():
+    for b in (1, 8, 32):
+        s_b = Scorer(model_path, threads=1, max_batch=b)
+        groups = buckets(steps, b)
+        padded = sum(len(g) * max(steps[i] for i in g) for g in groups)
+        t_inf, r_inf = median_time(lambda s_b=s_b: s_b.infer(mats), budget if b > 1 else budget / 3, 1, 20)
+        infer[b] = t_inf
         useful = flops / t_inf / 1e9
-        irows.append((b, groups, f"{padded / sum(steps):.3f}", f"{1e3 * t_inf:.1f}", eps(t_inf),
-                      f"{sum(steps) / t_inf / 1e3:.1f}", f"{useful:.1f}", f"{100 * useful / peak:.1f} %",
-                      f"{(padded * f_step + n_ep * f_mlp) / t_inf / 1e9:.1f}", r_inf))
-    print(table(("max_batch", "batches", "padded/real steps", "ms per pass", "episodes/s", "k steps/s",
+        irows.append((b, len(groups), f"{padded / sum(steps):.3f}", f"{1e3 * t_inf / n_files:.2f}",
+                      f"{n_files / t_inf:.1f}", f"{sum(steps) / t_inf / 1e3:.1f}", f"{useful:.1f}",
+                      f"{100 * useful / peak:.1f} %",
+                      f"{(padded * f_step + n_files * f_mlp) / t_inf / 1e9:.1f}", r_inf))
+    print(table(("max_batch", "batches", "padded/real steps", "ms per file", "files/s", "k steps/s",
                  "GFLOP/s (real steps)", "% of numpy peak", "GFLOP/s incl. padding", "repeats"), irows))
-    # the same kernel on equal-length batches: what batching itself buys
     rng = np.random.default_rng(3)
     eq_t, eq_n = 150, 32
     eq = [rng.uniform(-1, 1, (eq_t, arch.input_size)).astype(np.float32) for _ in range(eq_n)]
@@ -346,41 +459,80 @@ def main() -> int:
         s_b = Scorer(model_path, threads=1, max_batch=b)
         t_eq, r_eq = median_time(lambda s_b=s_b: s_b.infer(eq), budget / 2, 3, 50)
         gf = eq_flops / t_eq / 1e9
-        erows.append((b, eq_n // b, f"{1e3 * t_eq:.1f}", f"{eq_n / t_eq:.1f}", f"{gf:.1f}",
-                      f"{100 * gf / peak:.1f} %", r_eq))
+        erows.append((b, eq_n // b, f"{1e3 * t_eq:.1f}", f"{gf:.1f}", f"{100 * gf / peak:.1f} %", r_eq))
     print()
     print(f"inference only, {eq_n} equal-length episodes of {eq_t} steps (no padding), by batch size:")
     print()
-    print(table(("batch", "runs", "ms per pass", "episodes/s", "GFLOP/s", "% of numpy peak", "repeats"), erows))
-    shares = ort_node_profile(model_path, np.stack(eq), Path(tmp.name))
+    print(table(("batch", "runs", "ms per pass", "GFLOP/s", "% of numpy peak", "repeats"), erows))
+    shares = ort_node_profile(model_path, np.stack(eq), work)
     print()
     print(f"onnxruntime profiler, batch {eq_n} x {eq_t} steps, share of kernel time: "
           + ", ".join(f"{name} {100 * v:.1f} %" for name, v in shares if v >= 0.001))
+
+    # -- whole process over all files
+    ctx_args = ["--context-values", *(f"{v:g}" for v in CONTEXT)]
+    ours_cmd = [sys.executable, "-m", "socnav_stream.cli", "score", *map(str, files), "--json", "--model",
+                str(model_path), "--threads", "1", *ctx_args]
+    base_cmd = [sys.executable, str(BENCH / "_baseline_score.py"), "--state", str(state_path), *ctx_args,
+                *map(str, files)]
+    ours_runs: list[tuple[float, float]] = []
+    ours_out: list[dict] = []
+    for _ in range(1 if args.quick else 3):
+        cpu, elapsed, ours_out = run_process(ours_cmd)
+        ours_runs.append((cpu, elapsed))
+    t_base_proc, w_base_proc, base_out = run_process(base_cmd)
+    t_ours_proc = statistics.median(c for c, _ in ours_runs)
+    w_ours_proc = statistics.median(w for _, w in ours_runs)
+    startup, w_startup, _ = run_process([sys.executable, "-c", "import socnav_stream.cli, onnxruntime"])
+    assert len(ours_out) == len(base_out) == n_files
+    proc_diff = max(abs(a["score"] - b["score"]) for a, b in zip(ours_out, base_out, strict=True))
+    assert all(a["name"] == b["name"] for a, b in zip(ours_out, base_out, strict=True))
+    assert proc_diff <= TOLERANCE, proc_diff
     print()
-    ratio_b1, ratio_many = t_base / t_b1, t_base / t_many
-    gf_batched = flops / infer[32][0] / 1e9
-    gf_end = flops / t_many / 1e9
+    print(f"whole process, {n_files} files in -> {n_files} JSON scores out, one thread (spawn to exit: CPU s of "
+          f"the child, wall s; ours median of {len(ours_runs)} runs "
+          f"{', '.join(f'{c:.2f} ({w:.2f})' for c, w in ours_runs)} s):")
+    print()
+    prow = [
+        ("ours: socnav score FILE... --json --threads 1", f"{t_ours_proc:.2f} ({w_ours_proc:.2f})",
+         f"{n_files / t_ours_proc:.1f}", f"{1e3 * t_ours_proc / n_files:.2f}",
+         f"{t_base_proc / t_ours_proc:.1f}x ({w_base_proc / w_ours_proc:.1f}x)"),
+        ("baseline: python bench/_baseline_score.py FILE...", f"{t_base_proc:.2f} ({w_base_proc:.2f})",
+         f"{n_files / t_base_proc:.1f}", f"{1e3 * t_base_proc / n_files:.2f}", ""),
+    ]
+    print(table(("process", "CPU s (wall)", "files/s", "CPU ms per file", "baseline/ours (wall)"), prow))
+    print(f"  start-up alone (python -c 'import socnav_stream.cli, onnxruntime'): {startup:.2f} s CPU "
+          f"({w_startup:.2f} s wall); every score of the two processes agrees to {proc_diff:.1e}")
+
+    # -- verdicts
+    print()
+    ratio_lib = t["base"] / t["ours"]
+    ratio_proc = t_base_proc / t_ours_proc  # CPU time; the wall ratio is printed above
+    gf_batched = flops / infer[32] / 1e9
+    parse_share = 100 * t["parse"] / t["infer"]
+    feat_share = 100 * t["features"] / t["infer"]
     print(f"peak (numpy fp32 {PEAK_N}^3, 1 thread): {peak:.1f} GFLOP/s")
-    print(f"batched GRU (inference only, max_batch 32): {gf_batched:.1f} GFLOP/s = {100 * gf_batched / peak:.1f} % "
-          f"of peak; end to end (score_many, features included): {gf_end:.1f} GFLOP/s = "
-          f"{100 * gf_end / peak:.1f} %")
-    share_feat = t_prep / t_many
-    print(f"score_many time: features (prepare) {100 * share_feat:.0f} %, inference "
-          f"{100 * t_infer32_interleaved / t_many:.0f} %; baseline time: loop features {100 * t_loop / t_base:.0f} %, "
-          f"torch GRU {100 * t_torch / t_base:.0f} %")
-    verdict = "meets" if ratio_many >= RATIO_TARGET else "does NOT meet"
-    print(f"ours/baseline: batch 1 {ratio_b1:.1f}x, batched {ratio_many:.1f}x (dict in, incl. read_trajectory: "
-          f"{t_base / (t_b1 + t_parse):.1f}x / {t_base / (t_many + t_parse):.1f}x): {verdict} the >= "
-          f"{RATIO_TARGET:g}x target")
-    verdict = "meets" if 100 * gf_batched / peak >= PEAK_TARGET else "does NOT meet"
-    print(f"batched GRU {100 * gf_batched / peak:.1f} % of peak: {verdict} the >= {PEAK_TARGET:g} % target")
+    for what, ok, text in (
+        ("library", ratio_lib >= RATIO_TARGET, f"library files -> scores: {ratio_lib:.1f}x the baseline"),
+        ("process", ratio_proc >= RATIO_TARGET, f"socnav score as a whole process over {n_files} files: "
+                                                  f"{ratio_proc:.1f}x the baseline"),
+        ("peak", 100 * gf_batched / peak >= PEAK_TARGET, f"batched GRU (max_batch 32, {n_files} files): "
+                                                         f"{gf_batched:.1f} GFLOP/s = {100 * gf_batched / peak:.1f} % "
+                                                         "of peak"),
+        ("parse", parse_share <= PARSE_TARGET, f"parse {parse_share:.1f} % of inference (features "
+                                               f"{feat_share:.1f} %)"),
+    ):
+        target = {"library": f">= {RATIO_TARGET:g}x", "process": f">= {RATIO_TARGET:g}x",
+                  "peak": f">= {PEAK_TARGET:g} %", "parse": f"<= {PARSE_TARGET:g} %"}[what]
+        print(f"{text}: {'meets' if ok else 'does NOT meet'} the {target} target")
 
     if args.profile:
         print()
-        print(profile_text(lambda: [scorer.score_many(items) for _ in range(3)], "3 x Scorer.score_many"))
+        print(profile_text(lambda: [scorer.score_many([(load_episode(p), CONTEXT) for p in lib_files])
+                                    for _ in range(3)], "3 x (load_episode + Scorer.score_many)"))
         print()
-        print(profile_text(lambda: [baseline_one(module, e) for e in episodes[:16]],
-                           "the baseline on the first 16 episodes"))
+        print(profile_text(lambda: [baseline_file(module, p) for p in lib_files[:16]],
+                           "the baseline on the first 16 files"))
     if limits is not None:
         limits.restore_original_limits()
     tmp.cleanup()

@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
-import threading
 import time
 from collections import OrderedDict
 from collections.abc import Hashable, Sequence
-from functools import partial
 from typing import Any
 
-from socnav_stream.errors import SocnavError
+from socnav_stream.bus import keyexpr
+from socnav_stream.bus.service import BusService, Inbound
+from socnav_stream.errors import BusError, ExporterError
 from socnav_stream.wire import keys
-from socnav_stream.wire.codec import Rejection, encode
-from socnav_stream.wire.messages import ServiceStatus
+from socnav_stream.wire.codec import Rejection
+
+__all__ = ["BaseExporter", "ExporterError", "KeySelection", "Recent", "check_same_ids", "parse_hostport",
+           "parsed_ids"]
 
 log = logging.getLogger("socnav.exporters")
 
@@ -38,10 +39,6 @@ ROBOT_LEAVES = ("closed", "score", "errors")  # narrowed by --keys; the @svc lea
 CLOSED_MAX_BYTES = 64 << 20  # announcements may carry the trajectory inline (the worker accepts as much)
 
 
-class ExporterError(SocnavError):
-    """An exporter cannot start as configured (bad key expression, missing package, locked directory...)."""
-
-
 class KeySelection:
     """Which robot-level results an exporter processes, from user key expressions such as `socnav/fleetA/**`.
 
@@ -52,12 +49,11 @@ class KeySelection:
     """
 
     def __init__(self, key_exprs: Sequence[str] | None = None) -> None:
-        import zenoh
-
         self.exprs = tuple(key_exprs or ())
         try:
-            self._kx = [zenoh.KeyExpr(k) for k in self.exprs]
-        except Exception as exc:
+            for k in self.exprs:
+                keyexpr.check(k)
+        except BusError as exc:
             raise ExporterError(f"invalid key expression in {list(self.exprs)}: {exc}") from None
         if self.exprs and not any(self.subscriptions(ROBOT_LEAVES)):
             raise ExporterError(f"--keys {' '.join(self.exprs)} selects no closed/score/errors keys "
@@ -77,22 +73,19 @@ class KeySelection:
 
     def subscriptions(self, leaves: Sequence[str]) -> list[tuple[str, str]]:
         """(leaf, key expression) pairs to declare subscribers on; no two of one leaf intersect."""
-        import zenoh
-
         out: list[tuple[str, str]] = []
         for leaf in leaves:
             if leaf not in ROBOT_LEAVES or not self.exprs:
                 out.append((leaf, LEAF_PATTERNS[leaf]))
                 continue
             pats: list[str] = []
-            for user in self._kx:
-                p = self._narrow(str(user), leaf)
-                if user.intersects(zenoh.KeyExpr(p)) and p not in pats:
+            for user in self.exprs:
+                p = self._narrow(user, leaf)
+                if keyexpr.intersects(user, p) and p not in pats:
                     pats.append(p)
-            kxs = [zenoh.KeyExpr(p) for p in pats]
-            kept = [p for p, k in zip(pats, kxs, strict=True)
-                    if not any(o is not k and o.includes(k) for o in kxs)]
-            if any(zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b)) for i, a in enumerate(kept) for b in kept[i + 1:]):
+            kept = [p for i, p in enumerate(pats)
+                    if not any(j != i and keyexpr.includes(o, p) for j, o in enumerate(pats))]
+            if any(keyexpr.intersects(a, b) for i, a in enumerate(kept) for b in kept[i + 1:]):
                 kept = [LEAF_PATTERNS[leaf]]
             out += [(leaf, p) for p in kept]
         return out
@@ -100,7 +93,7 @@ class KeySelection:
     def accepts(self, key: str) -> bool:
         if not self.exprs or key.startswith(f"{keys.ROOT}/@svc/"):
             return True
-        return any(k.includes(key) for k in self._kx)
+        return any(keyexpr.includes(k, key) for k in self.exprs)
 
 
 class Recent:
@@ -139,110 +132,76 @@ def parse_hostport(text: str, default_port: int = 9464) -> tuple[str, int]:
     return host, value
 
 
-class BaseExporter:
-    """A service that subscribes to result keys and hands each sample to `handle` on its own thread.
+class BaseExporter(BusService):
+    """A `BusService` that subscribes to result keys and hands each message to `process` on its thread.
 
-    Subclasses set `name` and `leaves` and implement `handle(leaf, key, payload)` (raising `Rejection` for a
-    malformed message), optionally `open`/`close`, `on_malformed`, `on_dropped`, `tick` (about once a second)
-    and `poll` (every loop).
+    Subclasses set `name` and `leaves` and implement `process(leaf, key, payload)` (raising `Rejection` for a
+    malformed message), optionally `open`/`close` (before subscribing / after draining), `on_malformed`,
+    `on_dropped`, `housekeeping` (about once a second) and `poll` (at least every 0.1 s).
+
+    session: an open Zenoh session.
+    key_exprs: user key expressions selecting robots (default: every fleet), see `KeySelection`.
+    ident: exporter id for its status and liveliness token (default ``<name>-<pid>``).
+    queue_size: capacity of each inbox queue (results; errors and status).
+    publish_status: publish the exporter's own `ServiceStatus` every second.
     """
 
     name = "exporter"
     leaves: tuple[str, ...] = ()
-    status_interval = 1.0
+    tick_interval = 0.1
+    housekeeping_interval = 1.0
+    _PRIORITY_LEAVES = frozenset({"closed", "score"})  # results never wait behind error or status floods
 
     def __init__(self, session: Any, *, key_exprs: Sequence[str] | None = None, ident: str | None = None,
                  queue_size: int = 10000, publish_status: bool = True) -> None:
-        self.session = session
         self.selection = KeySelection(key_exprs)
-        self.ident = keys.check_id(ident or f"{self.name}-{os.getpid()}", "exporter id")
-        self.queue: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=queue_size)
-        self.publish_status = publish_status
-        self.counters: dict[str, int] = {"received": 0, "processed": 0, "malformed": 0, "dropped": 0,
-                                         "filtered": 0, "internal_errors": 0}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._decls: list[Any] = []
+        counters = {"received": 0, "processed": 0, "malformed": 0, "dropped": 0, "filtered": 0,
+                    "internal_errors": 0}
+        super().__init__(session, role="exporter", ident=ident or f"{self.name}-{os.getpid()}",
+                         priority_size=queue_size, bulk_size=queue_size, publish_status=publish_status,
+                         counters=counters)
+        self.status_keys = ",".join(self.selection.exprs) or None
+        self._opened = False
+        self._next_housekeeping = 0.0
         self._last_warning = 0.0
         self._suppressed = 0
-
-    # ------------------------------------------------------------------ zenoh side (callbacks enqueue only)
-
-    def _enqueue(self, leaf: str, sample: Any) -> None:
-        try:
-            self.queue.put_nowait((leaf, sample))
-        except queue.Full:
-            self.counters["dropped"] += 1
-            self.on_dropped()
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> BaseExporter:
-        self.open()
         try:
-            for leaf, pattern in self.selection.subscriptions(self.leaves):
-                self._decls.append(self.session.declare_subscriber(pattern, partial(self._enqueue, leaf)))
-            self._decls.append(self.session.liveliness().declare_token(keys.alive("exporter", self.ident)))
-            self._thread = threading.Thread(target=self._run, name=f"socnav-{self.ident}", daemon=True)
-            self._thread.start()
+            super().start()
         except BaseException:
-            self.stop()  # release what open() took (HTTP port, file lock)
+            if self._opened:
+                self._opened = False
+                self.close()  # release what open() took (HTTP port, file lock)
             raise
         return self
 
-    def stop(self) -> None:
-        """Undeclare first (nothing new arrives), then let the thread drain what is queued, then close."""
-        for d in self._decls:
-            try:
-                d.undeclare()
-            except Exception:  # the session may already be closed
-                pass
-        self._decls.clear()
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=60)
-            self._thread = None
-        self.close()
+    def on_start(self) -> None:
+        self.open()
+        self._opened = True
+        for leaf, pattern in self.selection.subscriptions(self.leaves):
+            self.subscribe(pattern, leaf, priority=leaf in self._PRIORITY_LEAVES)
+
+    def on_stop(self) -> None:
+        if self._opened:
+            self._opened = False
+            self.close()
 
     def __enter__(self) -> BaseExporter:
         return self.start()
 
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
     # ------------------------------------------------------------------ exporter thread
 
-    def _run(self) -> None:
-        next_tick = 0.0
-        while True:
-            try:
-                leaf, sample = self.queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._stop.is_set():
-                    break
-            else:
-                self._process(leaf, sample)
-            self._safe(self.poll)
-            now = time.monotonic()
-            if now >= next_tick:
-                next_tick = now + self.status_interval
-                self._safe(self.tick)
-                if self.publish_status:
-                    self._safe(self._publish_status)
-
-    def _process(self, leaf: str, sample: Any) -> None:
+    def handle(self, item: Inbound) -> None:
+        leaf, key = item.kind, item.key
         self.counters["received"] += 1
-        try:
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-        except Exception as exc:  # pragma: no cover - a broken sample object
-            self._malformed(leaf, "?", f"unreadable sample: {exc}")
-            return
         if not self.selection.accepts(key):
             self.counters["filtered"] += 1
             return
         try:
-            self.handle(leaf, key, payload)
+            self.process(leaf, key, item.payload)
         except Rejection as rej:
             self._malformed(leaf, key, str(rej))
         except Exception:
@@ -250,6 +209,20 @@ class BaseExporter:
             log.exception("%s: failed to handle a sample on %s", self.ident, key)
         else:
             self.counters["processed"] += 1
+        self._poll()
+
+    def tick(self, now: float) -> None:
+        self._poll()
+        if now >= self._next_housekeeping:
+            self._next_housekeeping = now + self.housekeeping_interval
+            self.housekeeping()
+
+    def _poll(self) -> None:
+        try:
+            self.poll()
+        except Exception:
+            self.counters["internal_errors"] += 1
+            log.exception("%s: poll failed", self.ident)
 
     def _malformed(self, leaf: str, key: str, reason: str) -> None:
         self.counters["malformed"] += 1
@@ -262,22 +235,6 @@ class BaseExporter:
         else:
             self._suppressed += 1
 
-    def _safe(self, fn: Any) -> None:
-        try:
-            fn()
-        except Exception:
-            self.counters["internal_errors"] += 1
-            log.exception("%s: %s failed", self.ident, getattr(fn, "__name__", fn))
-
-    def _publish_status(self) -> None:
-        st = ServiceStatus(role="exporter", id=self.ident, t=time.time(), queue_depth=self.queue.qsize(),
-                           queue_capacity=self.queue.maxsize, counters=dict(self.counters),
-                           keys=",".join(self.selection.exprs) or None)
-        try:
-            self.session.put(keys.status("exporter", self.ident), encode(st))
-        except Exception as exc:  # closing session: not worth more than a debug line
-            log.debug("status publish failed: %s", exc)
-
     # ------------------------------------------------------------------ hooks
 
     def open(self) -> None:
@@ -286,20 +243,22 @@ class BaseExporter:
     def close(self) -> None:
         """Release resources after the thread has drained the queue."""
 
-    def handle(self, leaf: str, key: str, payload: bytes) -> None:
+    def process(self, leaf: str, key: str, payload: bytes) -> None:
+        """Handle one message of `leaf` received on `key`; raise `Rejection` if it is malformed."""
         raise NotImplementedError
 
-    def tick(self) -> None:
-        """Periodic housekeeping on the exporter thread (about once a second)."""
+    def housekeeping(self) -> None:
+        """Periodic work on the exporter thread (about once a second)."""
 
     def poll(self) -> None:
-        """Called on the exporter thread after every sample and at least every 0.1 s: must be cheap."""
+        """Called on the exporter thread after every message and at least every 0.1 s: must be cheap."""
 
     def on_malformed(self, leaf: str) -> None:
         """Called on the exporter thread for every malformed message."""
 
-    def on_dropped(self) -> None:
+    def on_dropped(self, queue: str) -> None:
         """Called from the Zenoh callback when the inbox is full: must be O(1) and never block."""
+        self.counters["dropped"] += 1
 
 
 def parsed_ids(key: str, leaf: str) -> keys.ParsedKey:

@@ -1,9 +1,8 @@
 """The `socnav export` command: `socnav export prometheus` and `socnav export fleet-log`.
 
 `register(sub)` adds the command to the `socnav` parser (wired in by socnav_stream.cli); `main()` runs the
-same sub-commands standalone (`python -m exporters prometheus ...`). The socnav_stream.cli helpers are
-imported inside the functions, not at module level, so importing this module from socnav_stream.cli (or the
-other way round) can never meet a half-initialised module.
+same sub-commands standalone (`python -m exporters prometheus ...`). The bus options come from
+`socnav_stream.bus.cli` (a lower layer), so this module and `socnav_stream.cli` do not import each other.
 """
 
 from __future__ import annotations
@@ -15,6 +14,9 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
+
+from socnav_stream.bus.cli import add_bus_args
+from socnav_stream.bus.probe import open_bus_retrying
 
 
 @contextmanager
@@ -34,10 +36,8 @@ def _stop_on_signals() -> Iterator[threading.Event]:
 
 def _serve(args: argparse.Namespace, make: Callable[[Any], Any], describe: Callable[[Any], str]) -> int:
     """Open the session, start the exporter, wait for a signal, then stop the exporter before closing the session."""
-    from socnav_stream.cli._stream import open_bus
-
     with _stop_on_signals() as signalled:
-        session = open_bus(args)
+        session = open_bus_retrying(args)  # an exporter started before its router waits for it
         try:
             exporter = make(session)
             exporter.start()
@@ -89,8 +89,6 @@ def cmd_fleet_log(args: argparse.Namespace) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    from socnav_stream.cli._stream import add_bus_args
-
     p.add_argument("--keys", action="append", metavar="KEYEXPR",
                    help="only results under these key expressions, e.g. 'socnav/fleetA/**' (repeatable; "
                         "default: every fleet)")
@@ -98,37 +96,72 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_bus_args(p)
 
 
+class _ListenAlias(argparse.Action):
+    """`export prometheus --listen`: a Zenoh endpoint (PROTO/ADDR) as everywhere else, or, deprecated, the
+    HTTP HOST:PORT that `--http` now takes."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        from socnav_stream._argtypes import endpoint_problem, hostport
+
+        text = str(values)
+        if "/" in text and endpoint_problem(text) is None:
+            namespace.listen = [*(getattr(namespace, "listen", None) or []), text]
+            return
+        try:
+            namespace.metrics_listen = hostport(text)
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"argument {option_string}: {exc}")
+        print(f"socnav: warning: export prometheus {option_string} HOST:PORT is deprecated: use --http {text} "
+              "(--listen names a Zenoh endpoint in every other command)", file=sys.stderr)
+
+
 def _add_commands(sub: argparse._SubParsersAction) -> None:
-    # `--listen` is the HTTP address here (as in other Prometheus exporters), so the Zenoh listen endpoints
-    # that add_bus_args calls --listen move to --zenoh-listen (conflict_handler="resolve" drops the old one).
+    from socnav_stream._argtypes import hostport, non_negative_float, non_negative_int, positive_int
+
+    # `--http HOST:PORT` serves /metrics; `--listen` stays a Zenoh endpoint as in every command (an old
+    # `--listen HOST:PORT` still works, with a deprecation warning; conflict_handler="resolve" replaces
+    # add_bus_args' plain --listen by that alias).
     p = sub.add_parser("prometheus", conflict_handler="resolve",
                        help="serve scores, analytic metrics, errors and service status to Prometheus")
     _common(p)
+    p.add_argument("--http", dest="metrics_listen", type=hostport, default="127.0.0.1:9464", metavar="HOST:PORT",
+                   help="where to serve /metrics over HTTP (127.0.0.1:9464)")
+    p.add_argument("--listen", "--metrics-listen", dest="listen", default=[], action=_ListenAlias, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable); a HOST:PORT here is the deprecated form of --http")
     p.add_argument("--zenoh-listen", dest="listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--listen", "--metrics-listen", dest="metrics_listen", default="127.0.0.1:9464",
-                   metavar="HOST:PORT", help="where to serve /metrics (127.0.0.1:9464)")
-    p.add_argument("--max-robots", type=int, default=1000,
+                   help="Zenoh endpoint to listen on (repeatable; same as --listen ENDPOINT)")
+    p.add_argument("--max-robots", type=positive_int, default=1000,
                    help='distinct robot labels per fleet before the rest become "_other" (1000)')
-    p.add_argument("--max-fleets", type=int, default=100, help="distinct fleet labels (100)")
-    p.add_argument("--live-window", type=float, default=5.0,
+    p.add_argument("--max-fleets", type=positive_int, default=100, help="distinct fleet labels (100)")
+    p.add_argument("--live-window", type=non_negative_float, default=5.0,
                    help="a service is live if its status arrived in the last this many s (5)")
     p.set_defaults(run=cmd_prometheus)
 
     p = sub.add_parser("fleet-log", help="append one record per scored episode to daily JSONL (or Parquet) files")
-    p.add_argument("--out", required=True, metavar="DIR", help="directory of fleet-log-YYYY-MM-DD.jsonl files")
+    p.add_argument("--out", required=True, metavar="DIR", type=_log_dir,
+                   help="directory of fleet-log-YYYY-MM-DD.jsonl files (created if missing; must be writable)")
     p.add_argument("--format", choices=("jsonl", "parquet"), default="jsonl",
                    help="parquet also keeps a Parquet copy of each day (needs pyarrow); jsonl stays the source")
-    p.add_argument("--cache-size", type=int, default=10000,
+    p.add_argument("--cache-size", type=positive_int, default=10000,
                    help="announcements remembered for joining with their scores (10000)")
-    p.add_argument("--join-wait", type=float, default=2.0,
+    p.add_argument("--join-wait", type=non_negative_float, default=2.0,
                    help="hold a score up to this many s for its closed announcement (2; 0: never)")
-    p.add_argument("--dedupe-days", type=int, default=0,
+    p.add_argument("--dedupe-days", type=non_negative_int, default=0,
                    help="read only this many recent days for duplicate detection at start (0: all)")
-    p.add_argument("--parquet-interval", type=float, default=600.0,
+    p.add_argument("--parquet-interval", type=non_negative_float, default=600.0,
                    help="rewrite changed days' Parquet files at least this often, s (600)")
     _common(p)
     p.set_defaults(run=cmd_fleet_log)
+
+
+def _log_dir(text: str) -> str:
+    from socnav_stream._argtypes import writable_dir_problem
+
+    problem = writable_dir_problem(text, "fleet-log directory")
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
 
 
 def register(sub: argparse._SubParsersAction) -> None:

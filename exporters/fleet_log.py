@@ -334,7 +334,7 @@ class FleetLogExporter(BaseExporter):
         finally:
             self.files.close()
 
-    def tick(self) -> None:
+    def housekeeping(self) -> None:
         if self.fmt == "parquet" and self._dirty and time.monotonic() - self._last_parquet >= self.parquet_interval:
             self._export_parquet()
 
@@ -345,7 +345,7 @@ class FleetLogExporter(BaseExporter):
 
     # ------------------------------------------------------------------ exporter thread
 
-    def handle(self, leaf: str, key: str, payload: bytes) -> None:
+    def process(self, leaf: str, key: str, payload: bytes) -> None:
         parsed = parsed_ids(key, leaf)
         if leaf == "closed":
             ann = decode(EpisodeClosed, payload, CLOSED_MAX_BYTES)

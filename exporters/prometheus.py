@@ -253,7 +253,7 @@ class PrometheusExporter(BaseExporter):
         self.m_overflow = Counter("socnav_exporter_label_overflow", 'label values folded into "_other"',
                                   ["label"], registry=r)
         depth = Gauge("socnav_exporter_queue_depth", "exporter inbox depth", registry=r)
-        depth.set_function(self.queue.qsize)
+        depth.set_function(self.queue_depth)
         for m in ("closed", "score", "error", "status"):  # so zero rates show up before the first message
             self.m_messages.labels(m)
             self.m_malformed.labels(m)
@@ -295,16 +295,17 @@ class PrometheusExporter(BaseExporter):
 
     # ------------------------------------------------------------------ exporter thread
 
-    def on_dropped(self) -> None:
+    def on_dropped(self, queue: str) -> None:
+        super().on_dropped(queue)
         self.m_dropped.inc()
 
     def on_malformed(self, leaf: str) -> None:
         self.m_malformed.labels(_MESSAGE[leaf]).inc()
 
-    def tick(self) -> None:
+    def housekeeping(self) -> None:
         self.services.forget(time.monotonic())
 
-    def handle(self, leaf: str, key: str, payload: bytes) -> None:
+    def process(self, leaf: str, key: str, payload: bytes) -> None:
         if leaf == "closed":
             self._closed(key, payload)
         elif leaf == "score":

@@ -4,21 +4,21 @@ from pathlib import Path
 
 import pytest
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-if not SHARED.is_dir():  # CI clones main elsewhere with shared/ beside it
-    SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from socnav_stream.testing import wait_until
 
-EXAMPLE = SHARED / "example_trajectory.json"
-CONTEXT_CSV = SHARED / "anthropic_claude_context.csv"
-REFERENCE_NPY = SHARED / "example_trajectory.reference-features.npy"
+DATA = Path(__file__).resolve().parent / "data"  # the project's own copy (see tests/data/README.md)
+SHARED = DATA  # old name, kept for tests that still say `shared_data`
+
+EXAMPLE = DATA / "example_trajectory.json"
+CONTEXT_CSV = DATA / "anthropic_claude_context.csv"
+REFERENCE_NPY = DATA / "example_trajectory.reference-features.npy"
 MUSEUM = "A delivery robot is navigating in a museum."
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    if not EXAMPLE.is_file():
-        pytest.skip(f"shared data not found at {SHARED}")
-    return SHARED
+    """The directory of the test data files (tests/data/); they are part of the project, never skipped."""
+    return DATA
 
 
 def free_port() -> int:
@@ -48,30 +48,65 @@ def small_model(tmp_path_factory):
 
 @pytest.fixture
 def bus_pair():
-    """Two real Zenoh peer sessions on loopback: (listening, connecting)."""
-    import time
-
+    """Two real Zenoh peer sessions on loopback: (listening, connecting), returned once they are linked."""
     from socnav_stream.bus import open_session
 
     port = free_port()
     a = open_session(listen=[f"tcp/127.0.0.1:{port}"])
     b = open_session(connect=[f"tcp/127.0.0.1:{port}"])
-    time.sleep(0.3)
+    wait_until(lambda: connected(a, b), timeout=10, message=f"two Zenoh peers linked on port {port}")
     yield a, b
     b.close()
     a.close()
 
 
 def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05):
-    import time
+    """Poll `predicate` until truthy and return its value; on timeout return its last (falsy) value.
 
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    return predicate()
+    For `assert wait_for(...)`; new code uses `socnav_stream.testing.wait_until`, which raises itself."""
+    try:
+        return wait_until(predicate, timeout=timeout, interval=interval)
+    except AssertionError:
+        return predicate()
+
+
+def connected(*sessions) -> bool:
+    """Whether every Zenoh session has at least one linked peer or router (its `info` lists a zid)."""
+    return all(list(s.info.peers_zid()) or list(s.info.routers_zid()) for s in sessions)
+
+
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether something accepts TCP connections on host:port (e.g. a spawned router is up)."""
+    import socket
+
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+def subscribed(session, key_expr: str) -> bool:
+    """Whether a put on `key_expr` from `session` would reach some subscriber (Zenoh matching status)."""
+    pub = session.declare_publisher(key_expr)
+    try:
+        return bool(pub.matching_status.matching)
+    finally:
+        pub.undeclare()
+
+
+def queryable(session, key_expr: str) -> bool:
+    """Whether a get on `key_expr` from `session` would reach some queryable (Zenoh matching status)."""
+    querier = session.declare_querier(key_expr)
+    try:
+        return bool(querier.matching_status.matching)
+    finally:
+        querier.undeclare()
+
+
+def alive(session, key_expr: str) -> bool:
+    """Whether `session` sees a liveliness token on `key_expr` (e.g. `keys.alive("worker", "w1")`)."""
+    return any(r.ok is not None for r in session.liveliness().get(key_expr, timeout=2.0))
 
 
 def spawn_cli(*args: str):

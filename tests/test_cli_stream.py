@@ -5,13 +5,18 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 import urllib.request
 
-from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, spawn_cli, stop_proc, wait_for
+from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, listening, spawn_cli, stop_proc, wait_for
 
 from socnav_stream.bus import open_session
+from socnav_stream.testing import wait_until
 from socnav_stream.wire import keys
+
+FAMILIES = ("socnav_episodes_closed_total", "socnav_sn26_score_bucket", "socnav_sn26_score_last",
+            "socnav_episode_min_distance_human_meters_bucket", "socnav_episode_path_efficiency_bucket",
+            "socnav_episode_intrusion_ratio_b_bucket", "socnav_scoring_lag_seconds_bucket",
+            "socnav_aggregator_queue_depth", "socnav_live_services")
 
 
 def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
@@ -21,7 +26,7 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
     router = spawn_cli("router", "--listen", ep)
     procs = [router]
     try:
-        time.sleep(1.0)
+        wait_until(lambda: listening(port), 30, message=f"the router listening on {ep}")
         watcher = open_session(mode="client", connect=[ep])
         scores = []
         watcher.declare_subscriber(keys.ALL_SCORES, lambda s: scores.append(json.loads(s.payload.to_bytes())))
@@ -44,8 +49,12 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
         assert sim.returncode == 0, sim.stderr
         assert wait_for(lambda: any(s["robot"] == "replayer" for s in scores)
                         and sum(s["fleet"] == "simfleet" for s in scores) >= 2, 40)
-        time.sleep(2.5)  # a status round from every service
-        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
+
+        def scraped() -> str | None:  # after a status round from every service
+            text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
+            return text if all(f in text for f in FAMILIES) else None
+
+        text = wait_until(scraped, 30, message=f"every metric family of {FAMILIES} on the exporter")
         watcher.close()
     finally:
         logs = [stop_proc(p) for p in reversed(procs)]
@@ -54,10 +63,7 @@ def test_router_up_replay_simulate(tmp_path, small_model, shared_data):
     assert replayed[0]["context"]["text"] == MUSEUM
     assert "Traceback" not in "".join(logs), logs
     # Prometheus text from this run: the fleet-level metrics, labelled by fleet and robot, no episode ids
-    for family in ("socnav_episodes_closed_total", "socnav_sn26_score_bucket", "socnav_sn26_score_last",
-                   "socnav_episode_min_distance_human_meters_bucket", "socnav_episode_path_efficiency_bucket",
-                   "socnav_episode_intrusion_ratio_b_bucket", "socnav_scoring_lag_seconds_bucket",
-                   "socnav_aggregator_queue_depth", "socnav_live_services"):
+    for family in FAMILIES:
         assert family in text, family
     assert 'fleet="fa",robot="replayer"' in text or 'robot="replayer"' in text
     assert "ep-2" not in text  # no episode id ever becomes a label

@@ -5,11 +5,11 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 from mcap.reader import make_reader
 
-from socnav_stream.archive import read_episode
+from socnav_stream.archive import Layout, ScoreStore, read_episode
+from socnav_stream.testing import wait_until
 
 
 def test_demo_runs_archives_and_scores(tmp_path):
@@ -19,7 +19,7 @@ def test_demo_runs_archives_and_scores(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
     assert "NOT a human-aligned metric" in out and "sn26-gru-" in out
-    rows = [line for line in out.splitlines() if line.startswith("robot0")]
+    rows = [line for line in out.splitlines() if line.startswith("robot0") and "recording..." not in line]
     assert len(rows) >= 3
     assert "Foxglove" in out and str(archive) in out
     mcaps = sorted(archive.rglob("*.mcap"))
@@ -31,7 +31,8 @@ def test_demo_runs_archives_and_scores(tmp_path):
         assert {"/robot", "/humans", "/objects", "/task", "/env"} <= topics
         ep = read_episode(m)
         assert ep.trajectory is not None and ep.meta["socnav.close"]["reason"]
-        assert list(m.parent.glob(f"{m.stem}.score.*.json"))
+        ref = Layout(archive).parse(m)
+        assert ref is not None and ScoreStore(Layout(archive)).get(ref)
     assert "Traceback" not in proc.stderr
 
 
@@ -39,12 +40,18 @@ def test_demo_ctrl_c_keeps_closed_episodes(tmp_path):
     archive = tmp_path / "data"
     proc = subprocess.Popen([sys.executable, "-m", "socnav_stream.cli", "demo", "--duration", "600", "--rate", "4",
                              "--archive", str(archive)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(8)
+
+    def closed_and_open() -> bool:  # Ctrl-C while some episodes are archived and others still open
+        closed, active = list(archive.rglob("*.mcap")), list(archive.rglob("*.active"))
+        return bool(closed) and bool(active) and len(closed) + len(active) >= 3
+
+    wait_until(closed_and_open, 120, message="closed and open episodes in the demo's archive")
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 130, err  # interrupted, after a clean shutdown
     assert "episodes archived and scored" in out
     assert not list(archive.rglob("*.active"))  # every open episode was closed and archived
     mcaps = list(archive.rglob("*.mcap"))
     assert len(mcaps) >= 3
-    assert all(list(m.parent.glob(f"{m.stem}.score.*.json")) for m in mcaps)
+    layout = Layout(archive)
+    assert all(ScoreStore(layout).get(layout.parse(m)) for m in mcaps)  # type: ignore[arg-type]

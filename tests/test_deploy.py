@@ -13,7 +13,6 @@ import re
 import shlex
 import subprocess
 import sys
-import time
 
 import pytest
 from conftest import CONTEXT_CSV, EXAMPLE, MUSEUM, free_port, wait_for
@@ -29,6 +28,8 @@ from tlskit import (
     spawn_cli,
     stop,
 )
+
+from socnav_stream.testing import CollectingSink
 
 zenoh = pytest.importorskip("zenoh")
 yaml = pytest.importorskip("yaml")
@@ -160,6 +161,8 @@ def test_the_pipeline_runs_through_the_prod_acl(tmp_path, small_model, shared_da
         scores: list[dict] = []
         dash.declare_subscriber("socnav/*/*/episodes/*/score",
                                 lambda s: scores.append(json.loads(s.payload.to_bytes())))
+        statuses = CollectingSink()
+        dash.declare_subscriber("socnav/@svc/*/*/status", statuses.on_sample)
         procs.append(spawn_cli("aggregator", "--archive", str(archive), "--zenoh-config", str(conf["aggregator-1"]),
                                "--id", "aggregator-1", "--idle-timeout", "2"))
         procs.append(spawn_cli("worker", "--zenoh-config", str(conf["worker-1"]), "--id", "worker-1",
@@ -178,7 +181,11 @@ def test_the_pipeline_runs_through_the_prod_acl(tmp_path, small_model, shared_da
             _, err = rep.communicate(timeout=60)
             assert rep.returncode == 0, err
         assert wait_for(lambda: any(s["robot"] == "robotA" for s in scores), 30), scores
-        time.sleep(0.5)
+        # quiet: aggregator and worker each report, after that score, nothing open and nothing queued
+        mark = len(statuses)
+        statuses.wait_for(lambda st: {a["id"] for a in st.json()[mark:] if not a.get("queue_depth")
+                                      and not a.get("open_episodes")} >= {"aggregator-1", "worker-1"}, 20,
+                          message="aggregator-1 and worker-1 idle")
     finally:
         if dash is not None:
             dash.close()

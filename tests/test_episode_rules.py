@@ -109,12 +109,13 @@ def test_reorder_window_and_late_samples(agg):
 
 def test_idle_timeout(agg):
     send(agg, "task", task())
-    send(agg, "robot", robot(0.0), rx=100.0)
+    send(agg, "robot", robot(0.0), rx=99.9)
+    send(agg, "robot", robot(0.1), rx=100.0)
     agg.tick(119.0)
     assert not agg.bus.closed()
     agg.tick(120.5)
     (ep,) = agg.bus.closed()
-    assert ep.reason == "idle-timeout" and ep.frames == 1
+    assert ep.reason == "idle-timeout" and ep.frames == 2
 
 
 def test_max_duration_splits_into_a_new_episode(agg):
@@ -136,22 +137,25 @@ def test_new_task_closes_and_opens(agg):
     send(agg, "robot", robot(0.2))
     send(agg, "task", task(t=0.3, tid="b"))  # a new task
     send(agg, "robot", robot(0.4))
+    send(agg, "robot", robot(0.45))
     send(agg, "episode", {"t": 0.5, "action": "end"})
     first, second = agg.bus.closed()
     assert first.reason == "new-task" and first.frames == 3
     assert [f["goal"]["x"] for f in first.trajectory["sequence"]] == [5.0, 6.0, 6.0]
-    assert second.task["task_id"] == "b" and second.frames == 1
+    assert second.task["task_id"] == "b" and second.frames == 2
 
 
 def test_abort_and_restart(agg):
     send(agg, "episode", {"t": 0.0, "action": "start", "episode": "mine-1"})
     send(agg, "robot", robot(0.0))
+    send(agg, "robot", robot(0.05))
     send(agg, "episode", {"t": 0.1, "action": "start"})  # start while running: restart
     send(agg, "robot", robot(0.2))
+    send(agg, "robot", robot(0.25))
     send(agg, "episode", {"t": 0.3, "action": "abort"})
     first, second = agg.bus.closed()
     assert first.episode == "mine-1" and first.reason == "restarted"
-    assert second.reason == "aborted" and second.frames == 1
+    assert second.reason == "aborted" and second.frames == 2
 
 
 def test_samples_before_an_episode_are_counted_and_humans_kept(agg):
@@ -160,6 +164,7 @@ def test_samples_before_an_episode_are_counted_and_humans_kept(agg):
     assert agg.counters["outside_episode"] == 2
     send(agg, "task", task(t=0.05), rx=0.1)
     send(agg, "robot", robot(0.1), rx=0.2)
+    send(agg, "robot", robot(0.15), rx=0.25)
     send(agg, "episode", {"t": 0.2, "action": "end"})
     (ep,) = agg.bus.closed()
     assert ep.trajectory["sequence"][0]["people"][0]["id"] == 3
@@ -167,7 +172,8 @@ def test_samples_before_an_episode_are_counted_and_humans_kept(agg):
 
 def test_robot_lost_and_shutdown(agg):
     send(agg, "task", task())
-    send(agg, "robot", robot(0.0), rx=10.0)
+    send(agg, "robot", robot(0.0), rx=9.9)
+    send(agg, "robot", robot(0.1), rx=10.0)
     agg.robot_lost(F, R, now=10.5)
     agg.tick(11.0)  # within the grace period: still open
     assert not agg.bus.closed()
@@ -178,6 +184,8 @@ def test_robot_lost_and_shutdown(agg):
     agg.robot_lost(F, R, now=12.0)
     agg.tick(17.5)
     send(agg, "task", task(tid="z"), robot="r2")
+    send(agg, "robot", robot(0.0), robot="r2")
+    send(agg, "robot", robot(0.1), robot="r2")
     agg.shutdown()
     reasons = sorted(e.reason for e in agg.bus.closed())
     assert reasons == ["robot-lost", "shutdown"]
@@ -190,6 +198,8 @@ def test_rejections_name_robot_key_field_and_reason(agg):
     agg.handle_sample(keys.stream(F, R, "robot"), b"\xff\xfe")
     agg.handle_sample("socnav/fleetA/..%2F/robot", b"{}")
     agg.handle_sample(keys.stream(F, R, "robot"), b" " * (2 << 20))
+    send(agg, "robot", robot(0.0))
+    send(agg, "robot", robot(0.1))
     errs = agg.bus.errors()
     assert [(e.kind, e.field) for e in errs] == [("invalid", "x"), ("invalid", "people[0].x"), ("invalid", ""),
                                                 ("bad-key", "key"), ("oversize", "")]
@@ -202,7 +212,8 @@ def test_rejections_name_robot_key_field_and_reason(agg):
     (ep,) = agg.bus.closed()
     assert ep.rejected_samples == 3  # the invalid ones are archived on /rejected (not the oversize one)
     rejected = [s for s in read_episode(ep.archive.mcap).samples if s.stream == "rejected"]
-    assert len(rejected) == 3 and json.loads(rejected[0].payload)["field"] == "x"
+    assert len(rejected) == 3 and rejected[0].info["field"] == "x"
+    assert rejected[2].payload == b"\xff\xfe"  # raw bytes, as received (not escaped text)
 
 
 def test_rate_limit(tmp_path):
@@ -215,25 +226,31 @@ def test_rate_limit(tmp_path):
     assert [e.kind for e in bus.errors()] == ["rate-limit"]
 
 
-def test_recovery_replays_the_active_file(tmp_path):
+def test_restart_resumes_the_active_file(tmp_path):
     bus = Bus()
     a = Aggregator(tmp_path, bus, rules=Rules(flush_interval=0.0))
     send(a, "env", {"t": 0.0, "walls": [[0, 1, 2, 1]]})
     send(a, "task", task())
+    send(a, "episode", {"t": 0.0, "action": "start", "episode": "run-7"})
     for k in range(7):
-        send(a, "robot", robot(0.1 * k))
-    state = a.robots[(F, R)]
-    state.episode.archive.abandon()  # what a kill leaves behind: an .active file
-    active = list(tmp_path.rglob("*.mcap.active"))
-    assert len(active) == 1
+        send(a, "robot", {**robot(0.1 * k), "seq": k})
+    a.suspend()  # a clean stop (or what a kill leaves behind): the .active journal stays
+    assert len(list(tmp_path.rglob("*.mcap.active"))) == 1 and not bus.closed()
     bus2 = Bus()
-    b = Aggregator(tmp_path, bus2)
-    (ep,) = b.recover()
-    assert ep.reason == "recovered" and ep.frames == 7
-    assert ep.trajectory["walls"] == [[0, 1, 2, 1]]
+    b = Aggregator(tmp_path, bus2, rules=Rules(flush_interval=0.0, idle_timeout=120.0))
+    assert b.start() == [f"{F}/{R}/" + next(tmp_path.rglob("*.mcap.active")).parent.name + "/run-7"]
+    assert b.open_episodes() == {f"{F}/{R}": "run-7"}
+    for k in range(10, 13):  # seq 7..9 were lost while the aggregator was down
+        send(b, "robot", {**robot(0.1 * k), "seq": k})
+    b.tick(60.0)  # past the gap window: the gap is reported as lost
+    send(b, "episode", {"t": 1.3, "action": "end", "reason": "goal reached"})
+    (ep,) = bus2.closed()
+    assert ep.episode == "run-7" and ep.reason == "goal reached" and ep.frames == 10
+    assert ep.lost_samples == 3 and b.counters["lost"] == 3
+    assert ep.trajectory["walls"] == [[0, 1, 2, 1]] and ep.task["task_id"] == "a"
     assert not list(tmp_path.rglob("*.active*"))
-    assert read_episode(ep.archive.mcap).meta["socnav.close"]["reason"] == "recovered"
-    assert b.recover() == []  # idempotent
+    robots = [s for s in read_episode(ep.archive.mcap).samples if s.stream == "robot"]
+    assert len(robots) == 10
 
 
 def test_hostile_ids_never_reach_the_file_system(agg, tmp_path):
@@ -242,6 +259,7 @@ def test_hostile_ids_never_reach_the_file_system(agg, tmp_path):
         agg.handle_sample(f"socnav/fleetA/{bad}/task", json.dumps(task()).encode())
     send(agg, "episode", {"t": 0.0, "action": "start", "episode": "../../etc"})
     send(agg, "robot", robot(0.0))
+    send(agg, "robot", robot(0.1))
     agg.shutdown()
     for p in tmp_path.rglob("*"):
         assert ".." not in p.relative_to(tmp_path).parts

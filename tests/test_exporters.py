@@ -233,7 +233,8 @@ def test_prometheus_liveness_expires_and_exporter_survives_garbage(bus_pair):
         for junk in (b"", b"\xff\xfe", b"null", b"1e999", b'{"v": 2}', b"[" * 5000):
             put(pub, keys.score("fa", "r1", "j"), junk)
         assert wait_for(lambda: val(scrape(exp.url)[0], "socnav_exporter_malformed_total", message="score") == 6, 5)
-        time.sleep(0.7)
+        # the status is older than live_window (0.6 s): the aggregator is no longer counted as live
+        assert wait_for(lambda: val(scrape(exp.url)[0], "socnav_live_services", role="aggregator") == 0, 5)
         s, _ = scrape(exp.url)
         assert val(s, "socnav_live_services", role="aggregator") == 0
         assert val(s, "socnav_service_up", role="aggregator", service="agg9") == 0

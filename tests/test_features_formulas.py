@@ -40,7 +40,7 @@ from socnav_stream.spec import Trajectory, read_trajectory
 PI = math.pi
 INF = math.inf
 COL = {name: j for j, name in enumerate(FEATURE_NAMES)}
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"  # the project's copy of the shared example (tests/data/README.md)
 CTX = [0.0, 5.0, 10.0, 25.0, 50.0, 75.0, 90.0, 95.0, 99.0, 100.0]
 
 
@@ -98,7 +98,9 @@ def v(st, name) -> list[float]:
     return st.values[name].tolist()
 
 
-def approx(x, rel=1e-9, abs=1e-12):
+def approx(x, rel=3e-7, abs=1e-7):
+    # reference mode stores the stage-2 quantities as float32 (SN26_SPEC §B.1): a few float32 ulps, and
+    # float32(π/2) etc. leave ~1e-7 where a float64 rotation gives 0 (bit-level checks: test_features_float32)
     return pytest.approx(x, rel=rel, abs=abs)
 
 
@@ -136,8 +138,6 @@ def test_subsample_first_and_last_always_kept():
 
 def test_example_trajectory_keeps_84_steps():
     path = DATA / "example_trajectory.json"
-    if not path.exists():
-        pytest.skip("shared example trajectory not available")
     tr = read_trajectory(path)  # robot shape "Circle" (capitalised) must be accepted
     st = compute_steps(episode_arrays(tr), "reference")
     assert st.n == 84
@@ -153,8 +153,6 @@ def test_example_trajectory_keeps_84_steps():
 
 def test_example_trajectory_matches_reference_matrix():
     path, ref = DATA / "example_trajectory.json", DATA / "example_trajectory.reference-features.npy"
-    if not (path.exists() and ref.exists()):
-        pytest.skip("shared example data not available")
     # "A delivery robot is navigating in a museum." row of anthropic_claude_context.csv
     with open(DATA / "anthropic_claude_context.csv", newline="") as fh:
         wanted = "A delivery robot is navigating in a museum."
@@ -245,8 +243,8 @@ def test_goal_frame_rotated_goal_nonzero_position():
     # ω is not rotated: step2 ω = wrap(2 - (-3))/0.5 = (5 - 2π)/0.5 = -2.56637...
     assert v(st, "speed_a") == approx([0.0, 0.0, (5.0 - 2 * PI) / 0.5])
     # accelerations of the goal-frame velocities: ax' = [0, 1/0.5 = 2, 0]; ay' = [0, 0, -2/0.5 = -4]
-    assert v(st, "acceleration_x") == approx([0.0, 2.0, 0.0])
-    assert v(st, "acceleration_y") == approx([0.0, 0.0, -4.0])
+    assert v(st, "acceleration_x") == approx([0.0, 2.0, 0.0], abs=1e-6)  # float32(π/2): ~2e-7 (§B.1)
+    assert v(st, "acceleration_y") == approx([0.0, 0.0, -4.0], abs=1e-6)
     # dist_goal = |(x', y')| = [1, sqrt(1.25), 1]
     assert v(st, "dist_goal") == approx([1.0, math.sqrt(1.25), 1.0])
     # normalised: robot_x / 10, robot_a / π, speed_y / 2 (-1 at step 2), acceleration_y clamped to -3 -> -1
@@ -266,7 +264,7 @@ def test_goal_frame_uses_each_steps_goal_and_wraps_angle():
     assert v(st, "robot_y") == approx([1.0, -1.0])
     assert v(st, "robot_a") == approx([0.0, 0.5 - PI])
     assert v(st, "speed_x") == approx([0.0, -8.0])
-    assert v(st, "speed_y") == approx([0.0, 0.0], abs=1e-12)
+    assert v(st, "speed_y") == approx([0.0, 0.0], abs=1e-6)  # 8 · sin(-float32(π)) = 7e-7 in reference mode
     # robot_a wrap the other way: θ = 3.0, g_θ = -1.0 -> 4.0 - 2π = -2.2831853
     st = steps([frame(0.0, a=3.0, goal=(1.0, 0.0, -1.0)), frame(1.0, a=3.0, goal=(1.0, 0.0, -1.0))])
     assert v(st, "robot_a") == approx([4.0 - 2 * PI] * 2)
@@ -330,7 +328,8 @@ def test_object_distances(mode):
     frames = [frame(float(k), objects=[case[0]]) for k, case in enumerate(OBJECT_CASES)]
     st = steps(frames, mode)
     expected = [c[1] if mode == "reference" else c[2] for c in OBJECT_CASES]
-    assert v(st, "dist_nearest_obj") == approx(expected, rel=1e-9, abs=1e-12)
+    rel = 1.2e-7 if mode == "reference" else 1e-9  # reference: distances stored as float32 (§B.1)
+    assert v(st, "dist_nearest_obj") == approx(expected, rel=rel, abs=1e-12)
     assert v(st, "object_collision_flag") == [1.0 if e == 0.0 else 0.0 for e in expected]
 
 
@@ -338,7 +337,7 @@ def test_reference_object_distance_exceeds_exact_by_64gon_gap():
     st_ref = steps([frame(0.0, objects=[OBJECT_CASES[3][0]]), frame(1.0)], "reference")
     st_cln = steps([frame(0.0, objects=[OBJECT_CASES[3][0]]), frame(1.0)], "clean")
     gap = st_ref.values["dist_nearest_obj"][0] - st_cln.values["dist_nearest_obj"][0]
-    assert gap == approx(0.25 * (1 - math.cos(PI / 64)), rel=1e-6)  # 3.0114e-4 m
+    assert gap == approx(0.25 * (1 - math.cos(PI / 64)), rel=0, abs=1e-7)  # 3.0114e-4 m (reference: float32)
     # no object in frame 1 -> +inf -> normalised 1.0
     assert st_ref.values["dist_nearest_obj"][1] == INF
 
@@ -576,22 +575,25 @@ def test_social_thresholds_counts_and_intrusions():
     frames = [
         # d = 0.1, 0.5, 0.7, 1.0 -> A: 1, B: 2, C: 3
         frame(0.0, people=[(1, 0.7, 0.0), (2, 0.0, 1.1), (3, -1.3, 0.0), (4, 0.0, -1.6)], robot=RECT),
-        # d = 1.2 - 0.6 = 0.6 exactly (IEEE) -> < B = 0.6000000000000001 counts, < A does not
+        # d = 1.2 - 0.6 = 0.6 exactly (IEEE) -> < B = 0.6000000000000001 counts, < A does not; but the
+        # reference stores d as float32(0.6) = 0.6000000238 (§B.1), which is not < B: B counts it in clean only
         frame(1.0, people=[(5, 1.2, 0.0)], robot=RECT),
         frame(2.0, people=[(6, 1.35, 0.0)], robot=RECT),  # d = 0.75: only C
         frame(3.0, people=[(7, 1.45, 0.0)], robot=RECT),  # d = 0.85: none
     ]
     st = steps(frames)
-    assert st.values["dist_nearest_hum"][1] == 0.6
+    assert st.values["dist_nearest_hum"][1] == float(np.float32(0.6)) > SOCIAL_B
     assert v(st, "num_near_humansA") == [1.0, 0.0, 0.0, 0.0]
-    assert v(st, "num_near_humansB") == [2.0, 1.0, 0.0, 0.0]
+    assert v(st, "num_near_humansB") == [2.0, 0.0, 0.0, 0.0]
     assert v(st, "num_near_humansC") == [3.0, 1.0, 1.0, 0.0]
     assert v(st, "num_near_humansA2") == [1.0, 0.0, 0.0, 0.0]
-    assert v(st, "num_near_humansB2") == [4.0, 1.0, 0.0, 0.0]
+    assert v(st, "num_near_humansB2") == [4.0, 0.0, 0.0, 0.0]
     assert v(st, "num_near_humansC2") == [9.0, 1.0, 1.0, 0.0]
     assert v(st, "social_space_intrusionA") == [1.0, 0.0, 0.0, 0.0]
-    assert v(st, "social_space_intrusionB") == [1.0, 1.0, 0.0, 0.0]
+    assert v(st, "social_space_intrusionB") == [1.0, 0.0, 0.0, 0.0]
     assert v(st, "social_space_intrusionC") == [1.0, 1.0, 1.0, 0.0]
+    clean = steps(frames, "clean")  # RECT robot: clean uses one radius (half-diagonal 0.5), so d = 0.4 there
+    assert clean.values["dist_nearest_hum"][1] == approx(1.2 - 0.8, rel=1e-12)
     m = compute_features(traj(frames), CTX)
     assert m[:, COL["num_near_humansC"]].tolist() == approx([0.3, 0.1, 0.1, 0.0], rel=1e-6)
     assert m[:, COL["num_near_humansC2"]].tolist() == approx([0.09, 0.01, 0.01, 0.0], rel=1e-6)
@@ -607,7 +609,9 @@ SUCCESS_CASES = [
     (0.4, 0.5, (0.49, 0.0, 0.0), 1.0, 0.0),
     (0.4, 0.5, (0.0, 0.0, 0.5), 0.0, 0.0),  # angle error 0.5, strict < 0.5 fails
     (0.4, 0.5, (0.0, 0.0, -0.49), 1.0, 1.0),
-    (0.4, PI, (0.0, 0.0, PI), 0.0, 0.0),  # error exactly π, threshold π: fails
+    # error exactly π, threshold π: fails in clean; the reference stores float32(π) > π for both the heading
+    # and the threshold, and the wrapped error π - 8.7e-8 < float32(π) passes (§B.1)
+    (0.4, PI, (0.0, 0.0, PI), 1.0, 0.0),
     (0.4, PI, (0.0, 0.1, 3.0), 1.0, 1.0),  # threshold π: any error < π passes
     (0.4, 3.5, (0.0, 0.0, PI), 1.0, 1.0),  # threshold > π: always passes the angle test
     (0.4, 0.0, (0.0, 0.0, 0.0), 0.0, 0.0),  # angle_threshold 0 never succeeds, even exactly on the goal
@@ -622,7 +626,7 @@ def test_success(pos_th, ang_th, pose, ref, clean):
     assert v(st_cln, "success") == [clean, clean]
     assert v(st_ref, "goal_pos_threshold") == approx([pos_th + 0.1] * 2)
     assert v(st_cln, "goal_pos_threshold") == approx([pos_th] * 2)
-    assert v(st_ref, "goal_angle_threshold") == [ang_th, ang_th]
+    assert v(st_ref, "goal_angle_threshold") == [float(np.float32(ang_th))] * 2
     m = compute_features(traj(frames), CTX)
     assert m[0, COL["goal_angle_threshold"]] == approx(min(ang_th, PI) / PI, rel=1e-6)
     assert m[0, COL["goal_pos_threshold"]] == approx((pos_th + 0.1) / 10, rel=1e-6)
@@ -975,10 +979,10 @@ def test_distances_match_shapely_random():
     tr = traj(frames)
     got_ref = compute_steps(episode_arrays(tr), "reference").values["dist_nearest_obj"]
     got_cln = compute_steps(episode_arrays(tr), "clean").values["dist_nearest_obj"]
-    np.testing.assert_allclose(got_ref, exp_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got_ref, exp_ref, rtol=1.2e-7, atol=1e-12)  # stored as float32 (§B.1)
     np.testing.assert_allclose(got_cln, exp_cln, rtol=0, atol=1e-9)
     assert sum(e == 0.0 for e in exp_ref) > 5  # some overlaps are covered
-    assert np.all(got_ref >= got_cln - 1e-12)  # the 64-gon is inside the disc
+    assert np.all(got_ref >= got_cln * (1 - 1.2e-7) - 1e-12)  # the 64-gon is inside the disc (ref: float32)
 
     # walls: 4 random segments, 200 random robot positions
     walls = [list(rng.uniform(-3, 3, 4)) for _ in range(4)]
@@ -999,5 +1003,5 @@ def test_distances_match_shapely_random():
     exp_ref = np.asarray(exp_ref)
     not_tie = np.abs(exp_ref * 100 - np.floor(exp_ref * 100) - 0.5) > 1e-6  # skip rounding ties
     assert not_tie.sum() > 190
-    np.testing.assert_allclose(got_ref[not_tie], np.round(exp_ref[not_tie], 2), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got_ref[not_tie], np.round(exp_ref[not_tie], 2), rtol=1.2e-7, atol=1e-12)
     assert (exp_ref == 0.0).sum() > 5

@@ -5,10 +5,9 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import time
 
 import pytest
-from conftest import free_port, wait_for
+from conftest import connected, free_port, subscribed, wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -17,6 +16,7 @@ from socnav_stream.aggregator.core import Aggregator
 from socnav_stream.aggregator.service import AggregatorService
 from socnav_stream.bus import open_session
 from socnav_stream.producer import Producer
+from socnav_stream.testing import wait_until
 from socnav_stream.wire import keys
 
 STREAMS = list(keys.STREAMS)
@@ -79,12 +79,14 @@ def live(tmp_path_factory):
     archive = tmp_path_factory.mktemp("archive")
     agg_session = open_session(listen=[f"tcp/127.0.0.1:{port}"])
     robot_session = open_session(connect=[f"tcp/127.0.0.1:{port}"])
-    time.sleep(0.3)
+    wait_until(lambda: connected(agg_session, robot_session), 10, message="the two sessions linked")
     closed, errors = [], []
     agg_session.declare_subscriber(keys.ALL_CLOSED, lambda s: closed.append(json.loads(s.payload.to_bytes())))
     agg_session.declare_subscriber(keys.ALL_ERRORS, lambda s: errors.append(json.loads(s.payload.to_bytes())))
     agg_session.declare_subscriber(keys.SERVICE_ERRORS, lambda s: errors.append(json.loads(s.payload.to_bytes())))
     svc = AggregatorService(agg_session, archive, rules=Rules(idle_timeout=30, rate_limit=1e6)).start()
+    wait_until(lambda: subscribed(robot_session, "socnav/fleetA/good/robot"), 10,
+               message="the aggregator's subscription seen by the robot's session")
     hostile = robot_session.declare_publisher("socnav/fleetH/hostile/robot")  # noqa: F841 (keeps the route warm)
     yield {"agg": svc, "robot": robot_session, "closed": closed, "errors": errors, "archive": archive}
     svc.stop()

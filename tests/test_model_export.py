@@ -11,9 +11,10 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
+from numpy_gru import sn26_forward  # noqa: E402
+
 from socnav_stream.cli import main  # noqa: E402
 from socnav_stream.sn26.metadata import PREFIX, ModelError, ModelInfo  # noqa: E402
-from socnav_stream.sn26.numpy_gru import sn26_forward  # noqa: E402
 from socnav_stream.training.checkpoint import build_module, load_checkpoint  # noqa: E402
 from socnav_stream.training.model import SN26GRU, Architecture  # noqa: E402
 from socnav_stream.training.onnx_export import build_model, content_id, export, set_model_id, verify  # noqa: E402

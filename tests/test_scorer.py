@@ -156,7 +156,7 @@ def test_cli_score_table_and_json(small_model, shared_data, capsys):
     assert main(args) == 0
     out = capsys.readouterr()
     assert "sn26-gru-" in out.out and "random weights (test)" in out.out
-    assert "not a human-aligned metric" in out.err
+    assert "NOT a human-aligned metric" in out.out and "human-aligned" not in out.err  # said once
     assert main([*args, "--json"]) == 0
     row = json.loads(capsys.readouterr().out.splitlines()[0])
     assert row["model_id"].startswith("sn26-gru-") and 0 < row["score"] < 1 and row["steps"] == 84
@@ -171,7 +171,7 @@ def test_cli_score_reports_bad_files_and_still_scores_good(small_model, tmp_path
     rc = main(["score", str(good), str(bad), "--model", str(path), "--context-values", *["50"] * 10])
     out = capsys.readouterr()
     assert rc == 1
-    assert "good.json" in out.out and "invalid JSON" in out.err
+    assert "good.json" in out.out and "invalid JSON" in out.out and "1 of 2 file(s)" in out.err  # each error once
 
 
 def test_runtime_scoring_never_imports_torch(small_model, shared_data):

@@ -87,7 +87,8 @@ def env(tmp_path_factory):
     e = None
     try:
         e = Env(pki, port, router)
-        time.sleep(0.2)
+        ready = token().encode()  # the dashboard's subscriptions have reached the router
+        assert put_until_seen(router, "socnav/@svc/ready", ready, e.dash_seen), "the dashboard never subscribed"
         yield e
     finally:
         if e is not None:
@@ -210,9 +211,12 @@ def test_certificate_and_password_of_different_identities_match_no_subject(env):
     with env.client(None, cert="robotA", user="robotB") as mixed, env.client("robotA") as a:
         for key in ("socnav/fleetA/robotA/robot", "socnav/fleetA/robotB/robot"):
             mixed.put(key, tok)
-        time.sleep(0.3)
+        # no sentinel can follow on the mixed link (it may send nothing), so close it: the router ends the
+        # transport only after it has handled every message that came before the close on that link
+        zid = str(mixed.zid())
+        mixed.close()
+        assert wait_for(lambda: zid not in {str(t.zid) for t in env.router.info.transports()}, 10)
         assert put_until_seen(a, "socnav/fleetA/robotA/humans", tok, env.seen)
-        time.sleep(0.3)  # the two sessions are different links: no ordering to lean on
     assert env.seen.keys(tok) == {"socnav/fleetA/robotA/humans"}
 
 
@@ -279,7 +283,6 @@ def test_readers_subscribe_and_query_but_never_publish(env):
     with env.client("exporter") as ex, env.client("worker-1") as w:
         got = Seen()
         sub = ex.declare_subscriber("socnav/*/*/episodes/*/score", got)
-        time.sleep(0.2)
         key = f"socnav/fleetA/robotA/episodes/{tok}/score"
         assert put_until_seen(w, key, payload, got), "the exporter gets scores"
         ex.put(f"socnav/fleetA/robotA/episodes/{tok}/closed", payload)

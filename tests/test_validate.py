@@ -280,8 +280,11 @@ def test_strict_turns_warnings_into_exit_1(tmp_path, capsys):
 
 def test_strict_leaves_clean_and_unreadable_files_alone(tmp_path, capsys):
     clean = tmp_path / "clean.json"
-    clean.write_text(json.dumps(make_traj()))
+    grid = {"width": 1, "height": 1, "cell_size": 0.1, "x_orig": 0.0, "y_orig": 0.0, "angle_orig": 0.0, "data": [[0]]}
+    clean.write_text(json.dumps({**make_traj(), "grid": grid}))
     assert run_cli(capsys, str(clean), "--strict")[0] == 0
+    clean.write_text(json.dumps(make_traj()))  # no grid: the format's schema requires one (issue 13)
+    assert run_cli(capsys, str(clean))[0] == 0 and run_cli(capsys, str(clean), "--strict")[0] == 1
     assert run_cli(capsys, str(write_case(tmp_path, "empty")), "--strict")[0] == 2
     assert run_cli(capsys, str(write_case(tmp_path, "nan")), "--strict")[0] == 1
 

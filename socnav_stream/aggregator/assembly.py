@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import bisect
 import json
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +27,8 @@ DEFAULT_SHAPE = ShapeMsg(type="circle", width=0.5, length=0.5)
 @dataclass(frozen=True)
 class Rules:
     idle_timeout: float = 5.0
-    """Close an episode after this many seconds (receive clock) without a robot sample."""
+    """Close an episode after this many seconds without a robot sample (receive time of the robot's samples
+    against the processing position, so a lagging queue never closes live episodes)."""
     max_duration: float = 900.0
     """Close an episode whose producer-time span exceeds this; the next one starts with the same task."""
     staleness: float = 0.5
@@ -46,6 +48,62 @@ class Rules:
     lost_grace: float = 5.0
     """Close with `robot-lost` this long after the robot's liveliness token disappears, unless it comes
     back or samples resume first (a router restart drops every token for a moment)."""
+    time_window: float = 86400.0
+    """Accept a sample time t (seconds since the epoch) only within this many s of the receive clock;
+    a relative clock (0 <= t < 1e9 s: simulation or replay time) is accepted as it is. Else: rejected."""
+    clock_jump: float = 300.0
+    """A robot sample jumping more than this many s against the episode's clock is archived, not used."""
+    clock_jump_confirm: int = 3
+    """This many consecutive consistent clock jumps close the episode as `clock-jump` (clock was stepped)."""
+    max_episode_memory: int = 128 << 20
+    """Estimated bytes one open episode may hold; samples beyond it are rejected (`budget`), episode kept."""
+    max_robot_memory: int = 160 << 20
+    """Estimated bytes per robot (open episode plus the pre-episode buffer)."""
+    max_total_memory: int = 2 << 30
+    """Estimated bytes over all robots; samples beyond it are rejected (`budget`)."""
+    max_robots: int = 20000
+    """Robots tracked at once; idle ones (no open episode) are evicted first, else new robots are refused."""
+    robot_evict_after: float = 300.0
+    """Forget a robot's state (latched task/env, sequence numbers) after this many s without samples."""
+    max_rejected_bytes: int = 4 << 20
+    """Raw bytes of rejected payloads archived per episode; beyond it only the error record remains."""
+    min_frames: int = 2
+    """Episodes with fewer frames are not archived (an `episode-rejected` error record instead)."""
+    gap_window: float = 10.0
+    """A sequence gap not filled by late (recovered) samples within this many s is reported as lost."""
+    error_burst: int = 20
+    """Error records let through at once per error key and kind; then `error_rate` per second."""
+    error_rate: float = 1.0
+    """Error records per second per error key and kind after the burst; the rest are summarised."""
+    error_summary: float = 10.0
+    """Seconds between summary records of suppressed error records."""
+    max_open_writers: int = 256
+    """MCAP files kept open at once; the least recently written are suspended (file closed) beyond it."""
+    announce_retry: float = 10.0
+    """Re-announce a closed, unscored episode after this many s, doubling up to `announce_retry_max`."""
+    announce_retry_max: float = 600.0
+    """Longest pause between re-announcements of an unscored episode."""
+
+
+RULE_HELP = {
+    "time_window": "accept sample times (epoch s) only within this many s of the receive clock",
+    "clock_jump": "robot samples jumping more than this many s against the episode clock are not used",
+    "clock_jump_confirm": "consecutive consistent clock jumps that close the episode as clock-jump",
+    "max_episode_memory": "estimated bytes one open episode may hold (then samples are rejected)",
+    "max_robot_memory": "estimated bytes per robot (open episode + pre-episode buffer)",
+    "max_total_memory": "estimated bytes over all robots",
+    "max_robots": "robots tracked at once (idle ones evicted first)",
+    "robot_evict_after": "forget an idle robot's state after this many s without samples",
+    "max_rejected_bytes": "raw rejected payload bytes archived per episode",
+    "min_frames": "episodes with fewer frames are not archived",
+    "gap_window": "a sequence gap not filled within this many s is reported as lost",
+    "error_burst": "error records at once per error key and kind",
+    "error_rate": "error records per second per error key and kind after the burst",
+    "error_summary": "seconds between summaries of suppressed error records",
+    "max_open_writers": "MCAP files open at once (least recently written suspended beyond it)",
+    "announce_retry": "first re-announcement of an unscored episode after this many s (doubling)",
+    "announce_retry_max": "longest pause between re-announcements",
+}
 
 
 @dataclass
@@ -115,7 +173,10 @@ class EpisodeBuilder:
                                               shape, msg.drive))
             self.newest = max(self.newest, msg.t)
         elif stream == "humans":
-            self.humans.insert(msg.t, tuple((p.id, p.x, p.y, p.angle, p.keypoints) for p in msg.people))
+            # keypoints packed as doubles (3 per point): ~8x less memory than tuples of floats
+            self.humans.insert(msg.t, tuple((p.id, p.x, p.y, p.angle,
+                                             array("d", [v for k in p.keypoints for v in k])
+                                             if p.keypoints is not None else None) for p in msg.people))
         elif stream == "objects":
             self.objects.insert(msg.t, tuple((o.id, o.type, o.x, o.y, o.angle, o.shape.type, o.shape.width,
                                               o.shape.length) for o in msg.objects))
@@ -189,7 +250,7 @@ def _person(p: tuple[Any, ...]) -> dict[str, Any]:
     pid, x, y, angle, keypoints = p
     d: dict[str, Any] = {"id": pid, "x": x, "y": y, "angle": angle}
     if keypoints is not None:
-        d["keypoints"] = [list(k) for k in keypoints]
+        d["keypoints"] = [list(keypoints[i:i + 3]) for i in range(0, len(keypoints), 3)]
     return d
 
 

@@ -1,11 +1,19 @@
-"""The aggregator's logic, free of Zenoh: one state machine per robot, archive writing, announcements.
+"""The aggregator's logic, free of Zenoh and threads: decoded samples in, archive files and messages out.
 
-Driven by `handle_sample` (every received sample, in arrival order), `robot_lost`, `record_score` and
-`tick` (timeouts, flushing). Everything it sends goes through `publish(key, payload)`, so the service
-can put it on Zenoh and tests can collect it.
+Driven by `handle_sample` (every received producer sample, in processing order), `record_score`,
+`robot_lost`/`robot_alive`, `tick` (timeouts, flushing, gap reports, re-announcements) and `start`
+(resume what a previous run left open). Everything it sends goes through the injected `publish(key,
+payload)`, so a service can put it on Zenoh and tests can collect it. The parts:
 
-Episode life: opens on an `episode` start or on a live task; closes on end, abort, a new task, idle
-timeout, maximum duration, robot lost (liveliness), shutdown, or is recovered after a crash.
+* `episodes.EpisodeMachine`: when episodes open and close;
+* `accounting`: rate limits, sequence gaps (lost samples), error-record rate limits;
+* `recovery`: resuming `.active` episodes on start, rebuilding announcements of unscored episodes;
+* `socnav_stream.archive`: the files (the only code that knows archive paths).
+
+Input checks before a sample touches an episode: valid ids in the key, a decodable payload, a sample
+time within `Rules.time_window` of the receive clock (or a relative clock) and within what MCAP holds,
+the rate limit, the memory budgets. Every refusal is an error record (rate-limited per error key and
+kind, with periodic summaries) and a counter; the episode is untouched.
 """
 
 from __future__ import annotations
@@ -14,94 +22,141 @@ import json
 import logging
 import os
 import time
-from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections import OrderedDict
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules, same_task
-from socnav_stream.archive import EpisodeArchive, iter_active, read_episode, record_score, score_into_mcap
+from socnav_stream import scene
+from socnav_stream.aggregator import recovery
+from socnav_stream.aggregator.accounting import ErrorLimiter, RateLimiter, StreamSeq
+from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
+from socnav_stream.aggregator.episodes import EpisodeMachine, OpenEpisode, RobotState, cost, ns
+from socnav_stream.archive import EpisodeRef, EpisodeWriter, Layout, ScoreStore
+from socnav_stream.errors import ArchiveError, InvalidId
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import Rejection, decode, encode
-from socnav_stream.wire.keys import InvalidId, check_id
+from socnav_stream.wire.keys import check_id
 from socnav_stream.wire.messages import (
     STREAM_MODELS,
     ArchivePaths,
     EpisodeClosed,
-    EpisodeControl,
     ErrorRecord,
     ScoreResult,
-    Task,
 )
 
 log = logging.getLogger("socnav.aggregator")
-Publish = Callable[[str, bytes], None]
+Publish = Callable[[str, bytes], Any]
+RELATIVE_CLOCK = 1e9
+"""Sample times below this (about 2001-09-09 as epoch seconds) are a relative clock (simulation, replay)."""
+MCAP_MAX_T = (2**64 - 1) / 1e9
+COUNTERS = ("samples", "rejected", "late", "outside_episode", "lost", "episodes_closed", "episodes_rejected",
+            "episodes_resumed", "throttled", "queue_dropped", "scores_recorded", "scores_refused", "duplicates",
+            "recovered_samples", "clock_jumps", "time_rejected", "budget_rejected", "rejected_bytes_dropped",
+            "robots_evicted", "robots_refused", "errors_suppressed", "announced", "reannounced")
+HISTORY_GUARD = 120.0
+"""For this many s after start, samples of robots without an open episode that are not newer than their
+last archived frame are dropped as duplicates (the producers' caches replay up to 30 s of history)."""
+SWEEP_INTERVAL = 0.2
+"""Seconds (processing position) between sweeps over all robots: timeouts, gaps, eviction, re-announcing."""
+_CLOSED_INDEX = 100_000
+_MAX_PENDING = 100_000
+_REANNOUNCE_PER_TICK = 50
 
 
 @dataclass
-class _Open:
-    builder: EpisodeBuilder
-    archive: EpisodeArchive
-    opened_rx: float
-    last_robot_rx: float | None = None
-    started: bool = False
+class _Pending:
+    """A closed episode announced but not yet scored: re-announced with exponential backoff."""
 
-
-@dataclass
-class RobotState:
-    fleet: str
-    robot: str
-    env: tuple[Any, bytes, int] | None = None  # (message, raw payload, receive ns)
-    task: tuple[Task, bytes, int] | None = None
-    episode: _Open | None = None
-    pre: deque[tuple[str, Any, bytes, int, float]] = field(default_factory=lambda: deque(maxlen=2000))
-    rate_window: deque[float] = field(default_factory=deque)
-    throttled: int = 0
-    last_throttle_report: float = float("-inf")
-    last_seq: dict[str, int] = field(default_factory=dict)
-    lost: int = 0
-    lost_at: float | None = None  # when the liveliness token disappeared (receive clock)
+    ref: EpisodeRef
+    message: EpisodeClosed | None  # None: rebuilt from the archive when due
+    due: float
+    delay: float
 
 
 class Aggregator:
-    def __init__(self, archive_root: str | os.PathLike[str], publish: Publish, *, rules: Rules | None = None,
-                 source: str = "aggregator", defer: Callable[[Callable[[], None]], None] | None = None) -> None:
-        self.root = Path(archive_root)
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.publish = publish
+    """The aggregator core.
+
+    archive_root: the archive directory (or a `socnav_stream.archive.Layout`).
+    publish: `publish(key, payload)` for announcements, error records and summaries.
+    rules: episode rules and budgets (`assembly.Rules`).
+    source: this aggregator's id, written into records and archives.
+    clock: an object with `monotonic()`, `time()` and `time_ns()` (default the `time` module; tests pass
+        `socnav_stream.testing.Clock`).
+    on_closed: optional hook called with every `EpisodeClosed` (e.g. the catalogue).
+    """
+
+    def __init__(self, archive_root: str | os.PathLike[str] | Layout, publish: Publish, *,
+                 rules: Rules | None = None, source: str = "aggregator", clock: Any = time,
+                 on_closed: Callable[[EpisodeClosed], None] | None = None) -> None:
         self.rules = rules or Rules()
+        self.layout = archive_root if isinstance(archive_root, Layout) else Layout(
+            Path(archive_root), max_open_files=max(1, self.rules.max_open_writers))
+        self.root = Path(self.layout.root)
+        self.publish = publish
         self.source = source
-        self.robots: dict[tuple[str, str], RobotState] = {}
-        self.counters: dict[str, int] = {k: 0 for k in ("samples", "rejected", "late", "outside_episode", "lost",
-                                                          "episodes_closed", "throttled", "queue_dropped",
-                                                          "scores_recorded")}
-        self.closed_index: dict[tuple[str, str, str], Path] = {}
-        self.defer = defer or (lambda job: job())  # where slow archive maintenance runs
+        self.clock = clock
+        self.on_closed = on_closed
+        self.scores = ScoreStore(self.layout)
+        self.robots: OrderedDict[tuple[str, str], RobotState] = OrderedDict()  # least recently active first
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.machine = EpisodeMachine(self)
+        self.errors = ErrorLimiter(self.rules.error_burst, self.rules.error_rate, self.rules.error_summary)
+        self.closed_index: OrderedDict[tuple[str, str, str], EpisodeRef] = OrderedDict()
+        self.pending: dict[tuple[str, str, str], _Pending] = {}
+        self.position = float("-inf")  # receive time (monotonic) of the newest item processed
+        self.memory = 0  # estimated bytes held by all open episodes and buffers
+        self._writers: dict[int, OpenEpisode] = {}  # open episodes (their writers bound descriptors themselves)
         self._seq = 0
+        self._last_sweep = float("-inf")
+        self._archived_until: dict[tuple[str, str], float] = {}  # see start(): no episode archived twice
+        self._guard_until = float("-inf")
 
     # ------------------------------------------------------------------ errors
 
     def reject(self, fleet: str | None, robot: str | None, key: str, kind: str, reason: str, fld: str = "",
                sample_t: float | None = None) -> None:
+        """Count a refusal and publish its error record (unless rate-limited; then it is summarised)."""
         self.counters["rejected"] += 1
-        rec = ErrorRecord(fleet=fleet, robot=robot, key=key, kind=kind, field=fld, reason=reason,  # type: ignore[arg-type]
-                          sample_t=sample_t, received_at=time.time(), source=self.source)
         target = keys.errors(fleet, robot) if fleet and robot else keys.SERVICE_ERRORS
-        log.warning("rejected sample: robot=%s/%s key=%s field=%s kind=%s reason=%s", fleet, robot, key,
-                    fld or "-", kind, reason)
+        if not self.errors.allow(target, kind, self.clock.monotonic()):
+            self.counters["errors_suppressed"] += 1
+            return
+        rec = ErrorRecord(fleet=fleet, robot=robot, key=key, kind=kind, field=fld,  # type: ignore[arg-type]
+                          reason=reason, sample_t=sample_t, received_at=self.clock.time(), source=self.source)
+        log.warning("rejected: robot=%s/%s key=%s field=%s kind=%s reason=%s", fleet, robot, key, fld or "-",
+                    kind, reason)
         self.publish(target, encode(rec))
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add `n` to counter `name`."""
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    def _summaries(self, now: float, force: bool = False) -> None:
+        for target, kinds in self.errors.due_summaries(now, force):
+            parts = target.split("/")
+            fleet, robot = (parts[1], parts[2]) if target != keys.SERVICE_ERRORS else (None, None)
+            total = sum(kinds.values())
+            detail = ", ".join(f"{k} {n}" for k, n in sorted(kinds.items()))
+            rec = ErrorRecord(fleet=fleet, robot=robot, key=target, kind="suppressed",
+                              reason=f"{total} error record(s) suppressed by the rate limit ({detail})",
+                              received_at=self.clock.time(), source=self.source)
+            self.publish(target, encode(rec))
 
     # ------------------------------------------------------------------ input
 
     def handle_sample(self, key: str, payload: bytes, rx: float | None = None, rx_ns: int | None = None,
                       latched: bool = False) -> None:
-        """One received sample. Never raises for bad input: it is rejected with an error record instead.
+        """One received producer sample. Never raises for bad input: it is rejected with an error record.
 
-        `latched` marks env/task values fetched from a producer's queryable (a late join): they update
-        the robot's state but do not open an episode."""
-        rx = time.monotonic() if rx is None else rx
-        rx_ns = time.time_ns() if rx_ns is None else rx_ns
+        key: the key it arrived on; payload: its bytes; rx: receive time (monotonic s); rx_ns: receive
+        wall time (ns); latched: an env/task value fetched from a producer's queryable (late join): it
+        updates the robot's state but opens nothing and is not sequence-checked.
+        """
+        rx = self.clock.monotonic() if rx is None else rx
+        rx_ns = self.clock.time_ns() if rx_ns is None else rx_ns
+        self.position = max(self.position, rx)
         parsed = keys.parse(key)
         if parsed is None or parsed.kind not in STREAM_MODELS:
             return  # not a producer stream (announcements, scores, errors, other services)
@@ -110,24 +165,39 @@ class Aggregator:
         except InvalidId as exc:
             self.reject(None, None, key, "bad-key", str(exc), "key")
             return
-        state = self.robots.get((fleet, robot))
+        state = self._state(fleet, robot, key, rx)
         if state is None:
-            state = self.robots[(fleet, robot)] = RobotState(fleet, robot)
-        if not self._within_rate(state, rx, key):
+            return
+        if not latched and not state.rate.allow(rx):
+            self.counters["throttled"] += 1
+            if rx - state.last_rate_report >= 1.0:
+                state.last_rate_report = rx
+                self.reject(fleet, robot, key, "rate-limit", f"more than {self.rules.rate_limit:g} samples/s; "
+                            f"{state.rate.dropped} dropped so far")
             return
         stream = parsed.kind
         try:
             msg = decode(STREAM_MODELS[stream], payload, self.rules.max_message_bytes)
         except Rejection as rej:
             self.reject(fleet, robot, key, rej.kind, rej.reason, rej.field)
-            if state.episode is not None and rej.kind != "oversize":
-                state.episode.builder.rejected += 1
-                state.episode.archive.add_rejected(key, payload, rej.reason, rej.field, rej.kind, rx_ns)
+            self._archive_rejected(state, key, payload, rej.reason, rej.field, rej.kind, rx_ns)
+            return
+        why = self._time_problem(msg.t, rx_ns)
+        if why is not None:
+            self.counters["time_rejected"] += 1
+            self.reject(fleet, robot, key, "clock", why, "t", msg.t)
+            return
+        if self._archived_until and state.episode is None and not latched and \
+                msg.t <= self._archived_until.get((fleet, robot), float("-inf")):
+            self.counters["duplicates"] += 1  # history replayed by a producer's cache: already archived
+            return
+        if not latched and stream in ("robot", "humans", "objects") and not self._within_budget(state, stream,
+                                                                                              msg, payload, key):
             return
         self.counters["samples"] += 1
         seq = getattr(msg, "seq", None)
-        if seq is not None:
-            self._check_seq(state, stream, seq, key, msg.t)
+        if seq is not None and not latched and not self._sequence(state, stream, seq, rx, msg.t):
+            return
         if latched:
             if stream == "env":
                 state.env = (msg, payload, rx_ns)
@@ -135,271 +205,421 @@ class Aggregator:
                 state.task = (msg, payload, rx_ns)
             return
         try:
-            self._dispatch(state, stream, msg, payload, rx, rx_ns)
-        except OSError as exc:  # the archive disk: report, keep serving the other robots
+            self.machine.dispatch(state, stream, msg, payload, rx, rx_ns)
+        except (OSError, ArchiveError) as exc:  # the archive disk: report, keep serving the other robots
             self.reject(fleet, robot, key, "internal", f"archive write failed: {exc}")
+        if state.episode is not None:
+            self._touch(state.episode)
 
-    def _check_seq(self, state: RobotState, stream: str, seq: int, key: str, t: float) -> None:
-        """Producer sequence numbers: a forward gap means samples were lost on the way (e.g. while a
-        router restarted); it is counted and reported, never silent. A reset to 0 is a restarted producer."""
-        last = state.last_seq.get(stream)
-        state.last_seq[stream] = seq if last is None or seq > last or seq == 0 else last
-        if last is not None and seq > last + 1:
-            gap = seq - last - 1
-            state.lost += gap
-            self.counters["lost"] += gap
-            if state.episode is not None:
-                state.episode.builder.lost += gap
-            self.reject(state.fleet, state.robot, key, "lost",
-                        f"{gap} {stream} sample(s) missing before seq {seq} (lost in transit)", "seq", t)
+    def account(self, delta: int) -> None:
+        """Add `delta` estimated bytes to the aggregator-wide memory in use."""
+        self.memory += delta
 
-    def _within_rate(self, state: RobotState, rx: float, key: str) -> bool:
-        window = state.rate_window
-        window.append(rx)
-        while window and rx - window[0] > 1.0:
-            window.popleft()
-        if len(window) <= self.rules.rate_limit:
+    def _state(self, fleet: str, robot: str, key: str, rx: float) -> RobotState | None:
+        state = self.robots.get((fleet, robot))
+        if state is not None:
+            self.robots.move_to_end((fleet, robot))
+            state.last_rx = rx
+            return state
+        if len(self.robots) >= self.rules.max_robots:
+            self._evict(rx, need=1)
+            if len(self.robots) >= self.rules.max_robots:
+                self.counters["robots_refused"] += 1
+                self.reject(fleet, robot, key, "budget", f"{len(self.robots)} robots tracked (max_robots "
+                            f"{self.rules.max_robots}, every one with an open episode); sample refused", "key")
+                return None
+        state = self.robots[(fleet, robot)] = RobotState(fleet, robot, RateLimiter(self.rules.rate_limit), last_rx=rx)
+        return state
+
+    def _evict(self, now: float, need: int = 0) -> None:
+        """Forget robots without an open episode: idle ones always, the least recently active if `need`."""
+        for k in list(self.robots):
+            st = self.robots[k]
+            if st.episode is not None:
+                continue
+            if now - st.last_rx >= self.rules.robot_evict_after or need > 0:
+                self.account(-st.pre_memory)
+                del self.robots[k]
+                self.counters["robots_evicted"] += 1
+                need -= 1
+            elif need <= 0:
+                break  # ordered by activity: the rest are more recent
+
+    def _time_problem(self, t: float, rx_ns: int) -> str | None:
+        """Why sample time `t` is refused, or None (see `Rules.time_window`)."""
+        if 0.0 <= t < RELATIVE_CLOCK:
+            return None
+        now = rx_ns / 1e9
+        w = self.rules.time_window
+        if t < 0.0 or t > MCAP_MAX_T or abs(t - now) > w:
+            return (f"t={t!r} is outside the accepted window: within {w:g} s of the receive clock ({now:.0f}) "
+                    f"or a relative clock 0 <= t < {RELATIVE_CLOCK:g}; MCAP holds 0..{MCAP_MAX_T:.4g} s")
+        return None
+
+    def _within_budget(self, state: RobotState, stream: str, msg: Any, payload: bytes, key: str) -> bool:
+        ep = state.episode
+        if ep is None:
+            return True  # the pre-episode buffer is bounded on its own
+        c = cost(stream, msg, payload)
+        r = self.rules
+        which = None
+        if ep.memory + c > r.max_episode_memory:
+            which = f"the episode's memory budget ({r.max_episode_memory} bytes, max_episode_memory)"
+        elif state.memory + c > r.max_robot_memory:
+            which = f"the robot's memory budget ({r.max_robot_memory} bytes, max_robot_memory)"
+        elif self.memory + c > r.max_total_memory:
+            which = f"the aggregator's memory budget ({r.max_total_memory} bytes, max_total_memory)"
+        if which is None:
             return True
-        window.pop()
-        state.throttled += 1
-        self.counters["throttled"] += 1
-        if rx - state.last_throttle_report >= 1.0:
-            self.reject(state.fleet, state.robot, key, "rate-limit",
-                        f"more than {self.rules.rate_limit:g} samples/s; {state.throttled} dropped so far")
-            state.last_throttle_report = rx
+        self.counters["budget_rejected"] += 1
+        self.reject(state.fleet, state.robot, key, "budget", f"{stream} sample (~{c} bytes held) exceeds {which}; "
+                    f"not used, the episode is kept", "", msg.t)
         return False
 
-    def _dispatch(self, state: RobotState, stream: str, msg: Any, payload: bytes, rx: float, rx_ns: int) -> None:
+    def _archive_rejected(self, state: RobotState, key: str, payload: bytes, reason: str, fld: str, kind: str,
+                          rx_ns: int) -> None:
         ep = state.episode
-        if stream == "env":
-            state.env = (msg, payload, rx_ns)
-            if ep is not None:
-                ep.archive.add(stream, payload, rx_ns, _ns(msg.t))
-                ep.builder.add(stream, msg)
+        if ep is None or kind == "oversize":
             return
-        if stream == "task":
-            if ep is not None and not same_task(ep.builder.task, msg):
-                self.close(state, "new-task")
-                ep = None
-            state.task = (msg, payload, rx_ns)
-            if ep is None:
-                self._open(state, rx)  # archives the latched env and this task
-                return
-            ep.archive.add(stream, payload, rx_ns, _ns(msg.t))
-            ep.builder.add(stream, msg)
-            return
-        if stream == "episode":
-            self._control(state, msg, payload, rx, rx_ns)
-            return
-        if ep is None:
-            self.counters["outside_episode"] += 1
-            state.pre.append((stream, msg, payload, rx_ns, rx))
-            return
-        if stream == "robot" and len(ep.builder.robot_samples) and \
-                msg.t - ep.builder.robot_samples.times[0] > self.rules.max_duration:
-            self.close(state, "max-duration")
-            ep = self._open(state, rx)
-        ep.archive.add(stream, payload, rx_ns, _ns(msg.t))
-        if not ep.builder.add(stream, msg):
-            self.counters["late"] += 1
-        if stream == "robot":
-            ep.last_robot_rx = rx
-            if state.lost_at is not None and rx > state.lost_at:
-                state.lost_at = None  # it is sending again: not lost
+        ep.builder.rejected += 1
+        try:  # raw bytes while the episode's budget (max_rejected_bytes) lasts, then only the reason
+            if not ep.writer.add_rejected(key, payload, reason, fld, kind, rx_ns):
+                self.counters["rejected_bytes_dropped"] += len(payload)
+        except (OSError, ArchiveError) as exc:
+            log.warning("archive write failed: %s", exc)
 
-    def _control(self, state: RobotState, msg: EpisodeControl, payload: bytes, rx: float, rx_ns: int) -> None:
-        ep = state.episode
-        if msg.action == "start":
-            wanted = None
-            if msg.episode is not None:
-                try:
-                    wanted = check_id(msg.episode, "episode")
-                except InvalidId as exc:
-                    self.reject(state.fleet, state.robot, keys.stream(state.fleet, state.robot, "episode"),
-                                "invalid", f"{exc}; a generated id is used", "episode")
-            if ep is not None and (len(ep.builder.robot_samples) or ep.started):
-                self.close(state, "restarted")
-                ep = None
-            elif ep is not None and wanted is not None and wanted != ep.builder.episode:
-                ep.archive.discard()  # opened by the task a moment ago, still empty: take the producer's id
-                state.episode = ep = None
-            if ep is None:
-                ep = self._open(state, rx, wanted)
-            ep.started = True
-            ep.archive.add("episode", payload, rx_ns, _ns(msg.t))
-            return
-        if ep is None:
-            return  # end/abort with nothing open: nothing to close
-        ep.archive.add("episode", payload, rx_ns, _ns(msg.t))
-        self.close(state, (msg.reason or "end") if msg.action == "end" else "aborted")
+    def _sequence(self, state: RobotState, stream: str, seq: int, rx: float, t: float) -> bool:
+        """Account for a producer sequence number; False for a duplicate (dropped, counted)."""
+        tracker = state.seq.get(stream)
+        if tracker is None:
+            tracker = state.seq[stream] = StreamSeq()
+        verdict = tracker.see(seq, rx, t)
+        if verdict.kind == "duplicate":
+            self.counters["duplicates"] += 1
+            return False
+        if verdict.kind == "filled":
+            self.counters["recovered_samples"] += 1
+        return True
 
-    # ------------------------------------------------------------------ open / close
+    def _expire_gaps(self, now: float, states: list[RobotState] | None = None, why: str = "",
+                     into: OpenEpisode | None = None) -> None:
+        """Report gaps older than `gap_window` at `now` (all of them with now=inf) as lost."""
+        for state in self.robots.values() if states is None else states:
+            for stream, tracker in state.seq.items():
+                if not tracker.gaps:
+                    continue
+                gap = tracker.expire(now, self.rules.gap_window)
+                if not gap:
+                    continue
+                state.lost += gap
+                self.counters["lost"] += gap
+                ep = into or state.episode
+                if ep is not None:
+                    ep.builder.lost += gap
+                    if stream in ("episode", "task") and "control-gap" not in ep.flags:
+                        ep.flags.append("control-gap")
+                self.reject(state.fleet, state.robot, keys.stream(state.fleet, state.robot, stream), "lost",
+                            f"{gap} {stream} sample(s) missing and not recovered "
+                            f"{why or f'within {self.rules.gap_window:g} s'} (lost in transit or while this "
+                            "aggregator was down)", "seq")
+
+    # ------------------------------------------------------------------ writers
+
+    def _touch(self, ep: OpenEpisode) -> None:
+        self._writers[id(ep)] = ep
+
+    def _forget_writer(self, ep: OpenEpisode) -> None:
+        self._writers.pop(id(ep), None)
+
+    def discard(self, ep: OpenEpisode) -> None:
+        """Drop an open episode and its journal without a trace (it held no robot sample)."""
+        self._forget_writer(ep)
+        self.account(-ep.memory)
+        ep.writer.discard()
+
+    # ------------------------------------------------------------------ open / close (Host of the machine)
 
     def _new_id(self) -> str:
         self._seq += 1
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(self.clock.time()))
         return f"ep-{stamp}-{os.urandom(3).hex()}-{self._seq:04d}"
 
-    def _open(self, state: RobotState, rx: float, episode: str | None = None) -> _Open:
-        eid = episode or self._new_id()
-        if (state.fleet, state.robot, eid) in self.closed_index:
-            eid = self._new_id()
-        builder = EpisodeBuilder(state.fleet, state.robot, eid, self.rules)
-        archive = EpisodeArchive(self.root, state.fleet, state.robot, eid, flush_interval=self.rules.flush_interval,
-                                 meta={"aggregator": self.source})
-        ep = _Open(builder, archive, rx)
+    def open_episode(self, state: RobotState, rx: float, episode: str | None) -> OpenEpisode:
+        """Open a new episode for `state` (archiving its latched env/task and recent humans/objects)."""
+        opened_at = self.clock.time()
+        ref = self.layout.claim(state.fleet, state.robot, episode or self._new_id(), opened_at)
+        writer = EpisodeWriter(self.layout, ref, meta={"aggregator": self.source, "producer_episode": episode or ""},
+                               flush_interval=self.rules.flush_interval, opened_at=opened_at,
+                               rejected_budget=self.rules.max_rejected_bytes)
+        builder = EpisodeBuilder(state.fleet, state.robot, ref.episode, self.rules)
+        ep = OpenEpisode(builder, writer, ref, rx)
         for stream, latched in (("env", state.env), ("task", state.task)):
             if latched is not None:
                 msg, payload, rx_ns = latched
-                archive.add(stream, payload, rx_ns, _ns(msg.t))
+                writer.add(stream, payload, rx_ns, ns(msg.t))
                 builder.add(stream, msg)
-        for stream, msg, payload, rx_ns, when in state.pre:
-            if stream in ("humans", "objects") and rx - when <= self.rules.pre_episode:
-                archive.add(stream, payload, rx_ns, _ns(msg.t))
+                ep.memory += cost(stream, msg, payload)
+                self.account(cost(stream, msg, payload))
+        for stream, msg, payload, rx_ns, when, c in state.pre:
+            if rx - when <= self.rules.pre_episode:
+                writer.add(stream, payload, rx_ns, ns(msg.t))
                 builder.add(stream, msg)
+                ep.memory += c
+            else:
+                self.account(-c)
         state.pre.clear()
+        state.pre_memory = 0
         state.episode = ep
-        log.info("episode opened: %s/%s %s", state.fleet, state.robot, eid)
+        self._touch(ep)
+        log.info("episode opened: %s/%s %s", state.fleet, state.robot, ref.episode)
         return ep
 
-    def close(self, state: RobotState, reason: str) -> EpisodeClosed | None:
-        ep = state.episode
-        if ep is None:
-            return None
-        state.episode = None
-        return self._finish(ep.builder, ep.archive, reason)
-
-    def _finish(self, b: EpisodeBuilder, archive: EpisodeArchive, reason: str) -> EpisodeClosed:
+    def finish(self, ep: OpenEpisode, reason: str) -> None:
+        """Close `ep`: archive it and announce it, or, with fewer than `min_frames` frames, refuse it."""
+        self._forget_writer(ep)
+        self.account(-ep.memory)
+        b = ep.builder
+        state = self.robots.get((b.fleet, b.robot))
+        if state is not None:  # gaps still open now belong to this episode: nothing can fill them any more
+            self._expire_gaps(float("inf"), [state], "before the episode closed", ep)
         traj = b.trajectory(reason, self.source)
+        frames = len(traj["sequence"])
+        if frames < self.rules.min_frames:
+            self._refuse_episode(ep, reason, frames)
+            return
+        scene.with_grid(traj)  # the dataset format requires the occupancy grid (§A.2)
         task = b.task
-        closed_at = time.time()
-        meta = {"reason": reason, "frames": str(len(traj["sequence"])), "late_samples": str(b.late),
-                "lost_samples": str(b.lost),
+        closed_at = self.clock.time()
+        meta = {"reason": reason, "frames": str(frames), "late_samples": str(b.late), "lost_samples": str(b.lost),
                 "rejected_samples": str(b.rejected), "closed_at": repr(closed_at),
-                "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else ""}
+                "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else "",
+                "flags": ",".join(ep.flags)}
         data = json.dumps(traj, allow_nan=False).encode()  # serialised once: JSON file, attachment, size
-        mcap_path, json_path = archive.close(data, meta)
-        self.closed_index[(b.fleet, b.robot, b.episode)] = json_path
+        extra = scene.foxglove.messages(
+            scene.describe(traj), reason=reason, counts={"late": b.late, "lost": b.lost, "rejected": b.rejected},
+            closed_ns=round(closed_at * 1e9), relative_start_ns=round(ep.writer.opened_at * 1e9))
+        mcap_path, json_path = ep.writer.close(data, meta, extra_messages=extra)
+        self._remember(ep.ref)
         times = b.robot_samples.times
         msg = EpisodeClosed(
             fleet=b.fleet, robot=b.robot, episode=b.episode, reason=reason,
-            t_start=times[0] if times else 0.0, t_end=times[-1] if times else 0.0, frames=len(traj["sequence"]),
+            t_start=times[0] if times else 0.0, t_end=times[-1] if times else 0.0, frames=frames,
             samples=dict(b.counts), late_samples=b.late, rejected_samples=b.rejected, lost_samples=b.lost,
             task=task.model_dump(exclude_none=True) if task else None, context=task.context if task else None,
             context_values=list(task.context_values) if task and task.context_values else None,
             archive=ArchivePaths(mcap=str(mcap_path), trajectory=str(json_path)), aggregator=self.source,
             closed_at=closed_at)
-        if len(data) <= self.rules.inline_limit:
-            msg.trajectory = traj
         self.counters["episodes_closed"] += 1
-        log.info("episode closed: %s/%s %s reason=%s frames=%d", b.fleet, b.robot, b.episode, reason,
-                 len(traj["sequence"]))
-        self.publish(keys.closed(b.fleet, b.robot, b.episode), encode(msg))
-        return msg
+        log.info("episode closed: %s/%s %s reason=%s frames=%d", b.fleet, b.robot, b.episode, reason, frames)
+        if self.on_closed is not None:
+            try:
+                self.on_closed(msg)
+            except Exception:
+                log.exception("on_closed hook failed")
+        self.pending[(b.fleet, b.robot, b.episode)] = _Pending(
+            ep.ref, msg, self.clock.monotonic() + self.rules.announce_retry, self.rules.announce_retry)
+        while len(self.pending) > _MAX_PENDING:  # no worker for a long time: the next start finds the rest
+            del self.pending[next(iter(self.pending))]
+        if len(data) <= self.rules.inline_limit:
+            msg = msg.model_copy(update={"trajectory": traj})
+        self._announce(msg)
+
+    def _announce(self, msg: EpisodeClosed) -> None:
+        self.counters["announced"] += 1
+        self.publish(keys.closed(msg.fleet, msg.robot, msg.episode), encode(msg))
+
+    def _refuse_episode(self, ep: OpenEpisode, reason: str, frames: int) -> None:
+        b = ep.builder
+        why = (f"episode {b.episode} closed ({reason}) with {frames} frame(s), fewer than {self.rules.min_frames}: "
+               "not archived as a trajectory, not scored")
+        ep.writer.discard()
+        record = {"fleet": b.fleet, "robot": b.robot, "episode": b.episode, "reason": reason, "frames": frames,
+                  "samples": b.counts, "why": why, "closed_at": self.clock.time(), "aggregator": self.source}
+        try:  # a small record instead of MCAP + JSON (a flood of `start`s costs one file each, no scoring)
+            path = self.layout.rejected_path(ep.ref)
+            self.layout.make_dirs(path.parent)
+            self.layout.write_atomic(path, json.dumps(record).encode())
+        except (OSError, ArchiveError) as exc:
+            log.warning("cannot write the rejected-episode record: %s", exc)
+        self.counters["episodes_rejected"] += 1
+        self.reject(b.fleet, b.robot, keys.stream(b.fleet, b.robot, "episode"), "episode-rejected", why)
+
+    def _remember(self, ref: EpisodeRef) -> None:
+        self.closed_index[(ref.fleet, ref.robot, ref.episode)] = ref
+        while len(self.closed_index) > _CLOSED_INDEX:
+            self.closed_index.popitem(last=False)
 
     def robot_lost(self, fleet: str, robot: str, now: float | None = None) -> None:
         """The robot's liveliness token went away: close its episode after `lost_grace` unless it returns."""
         state = self.robots.get((fleet, robot))
         if state is not None and state.episode is not None:
-            state.lost_at = time.monotonic() if now is None else now
+            state.lost_at = self.clock.monotonic() if now is None else now
 
     def robot_alive(self, fleet: str, robot: str) -> None:
+        """The robot's liveliness token is (back) up."""
         state = self.robots.get((fleet, robot))
         if state is not None:
             state.lost_at = None
 
     def tick(self, now: float | None = None) -> None:
-        """Idle timeouts and bounded flushing; call often (the service does, every 50 ms)."""
-        now = time.monotonic() if now is None else now
-        for state in list(self.robots.values()):
-            ep = state.episode
-            if ep is None:
-                continue
-            last = ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx
-            if state.lost_at is not None and now - state.lost_at >= self.rules.lost_grace:
-                state.lost_at = None
-                self.close(state, "robot-lost")
-            elif now - last > self.rules.idle_timeout:
-                self.close(state, "idle-timeout")
-            else:
-                ep.archive.maybe_flush()
+        """Timeouts at processing position `now` (receive clock), flushing, gap reports, re-announcements.
+
+        now: the processing position: the current monotonic time when the input is caught up, else the
+        receive time of the last item processed (so a lagging queue never closes live episodes).
+        """
+        now = self.clock.monotonic() if now is None else now
+        for ep in list(self._writers.values()):
+            ep.writer.maybe_flush()
+        if abs(now - self._last_sweep) < SWEEP_INTERVAL:
+            return  # the sweeps below visit every robot: a few times a second is enough
+        self._last_sweep = now
+        if self._archived_until and self.clock.monotonic() > self._guard_until:
+            self._archived_until = {}
+        self.machine.expire(iter(list(self.robots.values())), now)
+        self._expire_gaps(now)
+        if self.robots and len(self.robots) > self.rules.max_robots // 2:
+            self._evict(now)
+        elif self.robots:
+            first = next(iter(self.robots.values()))
+            if now - first.last_rx >= self.rules.robot_evict_after:
+                self._evict(now)
+        self._summaries(self.clock.monotonic())
+        self._reannounce(self.clock.monotonic())
 
     def shutdown(self, reason: str = "shutdown") -> None:
+        """Close every open episode with `reason` (the `--close-on-exit` behaviour)."""
         for state in list(self.robots.values()):
-            self.close(state, reason)
+            self.machine.close(state, reason)
+        self._summaries(self.clock.monotonic(), force=True)
+
+    def suspend(self) -> None:
+        """Stop without closing: every open episode's `.active` file stays, to be resumed by the next start."""
+        for state in self.robots.values():
+            ep = state.episode
+            if ep is not None:
+                ep.writer.abandon()
+                state.episode = None
+        self._writers.clear()
+        self._summaries(self.clock.monotonic(), force=True)
 
     def open_episodes(self) -> dict[str, str]:
+        """`fleet/robot` → open episode id."""
         return {f"{f}/{r}": s.episode.builder.episode for (f, r), s in self.robots.items() if s.episode}
 
-    # ------------------------------------------------------------------ scores
+    # ------------------------------------------------------------------ start (resume, re-announce)
 
-    def record_score(self, payload: bytes) -> bool:
-        """Record a published score in the archive, for episodes this aggregator archived."""
-        try:
-            res = decode(ScoreResult, payload, 8 << 20)
-        except Rejection:
+    def start(self, fleets: Collection[str] | None = None) -> list[str]:
+        """Resume every `.active` episode left by the previous run and queue re-announcements of closed,
+        unscored episodes (call after subscribing to scores). Returns the resumed episodes' names.
+
+        fleets: only episodes of these fleets (an aggregator of `socnav/fleetA/**` sharing an archive with
+        others takes only its own); None: all."""
+        resumed = []
+        for rebuilt in recovery.resume_all(self.layout, self.rules, self.source, self._report_resume, fleets):
+            key = (rebuilt.ref.fleet, rebuilt.ref.robot)
+            state = self.robots.get(key)
+            if state is None:
+                state = self.robots[key] = RobotState(key[0], key[1], RateLimiter(self.rules.rate_limit),
+                                                      last_rx=self.clock.monotonic())
+            if state.episode is not None:  # two .active files of one robot: the older one is finished
+                self.machine.close(state, "superseded")
+            ep = OpenEpisode(rebuilt.builder, rebuilt.writer, rebuilt.ref, self.clock.monotonic(),
+                             last_robot_rx=self.clock.monotonic(), started=rebuilt.started, resumed=True,
+                             clock=rebuilt.clock, memory=rebuilt.memory)
+            ep.flags.append("resumed")
+            state.episode = ep
+            state.env, state.task = rebuilt.env, rebuilt.task
+            for stream, last in rebuilt.last_seq.items():
+                state.seq[stream] = StreamSeq(last=last, last_t=rebuilt.last_t.get(stream, float("-inf")))
+            self.account(ep.memory)
+            self._touch(ep)
+            self.counters["episodes_resumed"] += 1
+            resumed.append(rebuilt.ref.name)
+            if rebuilt.ended is not None:  # it had ended when the previous run stopped: close it now
+                self.machine.close(state, rebuilt.ended)
+        now = self.clock.monotonic()
+        self._archived_until = {}
+        for key, end in recovery.recent_ends(self.layout, HISTORY_GUARD, self.clock.time()).items():
+            if fleets is not None and key[0] not in fleets:
+                continue
+            self._archived_until[key] = end.t_end
+            state = self.robots.get(key)
+            if state is None:
+                state = self.robots[key] = RobotState(key[0], key[1], RateLimiter(self.rules.rate_limit),
+                                                      last_rx=now)
+            for stream, last in end.last_seq.items():  # replayed history is then a duplicate by its seq
+                if stream not in state.seq:
+                    state.seq[stream] = StreamSeq(last=last, last_t=end.last_t.get(stream, float("-inf")))
+        self._guard_until = now + HISTORY_GUARD
+        for ref in recovery.unscored(self.layout, self.scores):
+            if fleets is not None and ref.fleet not in fleets:
+                continue
+            self.pending.setdefault((ref.fleet, ref.robot, ref.episode), _Pending(ref, None, now, 0.0))
+        return resumed
+
+    def _report_resume(self, what: str, reason: str) -> None:
+        rec = ErrorRecord(key=what, kind="internal", reason=reason, received_at=self.clock.time(), source=self.source)
+        self.publish(keys.SERVICE_ERRORS, encode(rec))
+
+    def _reannounce(self, now: float) -> None:
+        due = [k for k, p in self.pending.items() if p.due <= now][:_REANNOUNCE_PER_TICK]
+        for k in due:
+            p = self.pending[k]
+            if self.scores.get(p.ref):
+                del self.pending[k]
+                continue
+            msg = p.message or recovery.announcement(self.layout, p.ref, self.source)
+            if msg is None:
+                del self.pending[k]
+                continue
+            p.message = msg
+            p.delay = min(self.rules.announce_retry_max, max(self.rules.announce_retry, p.delay * 2))
+            p.due = now + p.delay
+            self.counters["reannounced"] += 1
+            self._announce(msg)
+
+    # ------------------------------------------------------------------ scores and queries
+
+    def record_score(self, key: str, payload: bytes) -> bool:
+        """Record a published score in the archive (idempotent): only under the key's own ids, with a valid
+        model id, for an archived episode. True if the record was new."""
+        parsed = keys.parse(key)
+        if parsed is None or parsed.kind != "score" or parsed.episode is None:
             return False
-        path = self.closed_index.get((res.fleet, res.robot, res.episode))
-        if path is None:
-            try:
-                check_id(res.fleet), check_id(res.robot), check_id(res.episode)
-            except InvalidId:
-                return False
-            found = sorted((self.root / res.fleet / res.robot).glob(f"*/{res.episode}.json"))
-            if not found:
-                return False
-            path = found[0]
-        result = res.model_dump(mode="json")
-        new = record_score(path, result, mcap=False)
+        try:
+            fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
+            episode = check_id(parsed.episode, "episode")
+            res = decode(ScoreResult, payload, 8 << 20)
+            check_id(res.model_id, "model id")
+        except (InvalidId, Rejection) as exc:
+            self.counters["scores_refused"] += 1
+            self.reject(None, None, key, "invalid", f"score not recorded: {exc}", "score")
+            return False
+        if (res.fleet, res.robot, res.episode) != (fleet, robot, episode):
+            self.counters["scores_refused"] += 1
+            self.reject(None, None, key, "invalid", f"score body names {res.fleet}/{res.robot}/{res.episode}, "
+                        f"its key {fleet}/{robot}/{episode}: not recorded", "score")
+            return False
+        ref = self.closed_index.get((fleet, robot, episode)) or self.layout.find(fleet, robot, episode)
+        if ref is None:
+            return False
+        self.pending.pop((fleet, robot, episode), None)
+        new = self.scores.record(ref, res.model_dump(mode="json"))
         if new:
             self.counters["scores_recorded"] += 1
-            self.defer(lambda: score_into_mcap(path, result))
         return new
 
-    # ------------------------------------------------------------------ recovery
-
-    def recover(self) -> list[EpisodeClosed]:
-        """Finish every `.active` file left by a crash: replay its samples, close with reason `recovered`."""
-        out = []
-        for pending in sorted(self.root.rglob("*.mcap.active.recovering")):
-            # a crash during an earlier recovery: the original is the source of truth, not the partial copy
-            os.replace(pending, pending.with_name(pending.name.removesuffix(".recovering")))
-        for active in iter_active(self.root):
-            read = read_episode(active)
-            info = read.meta.get("socnav.episode", {})
-            try:
-                fleet, robot = check_id(info["fleet"]), check_id(info["robot"])
-                eid = check_id(info["episode"])
-            except (KeyError, InvalidId):
-                log.error("cannot recover %s: no valid socnav.episode metadata; left in place", active)
-                continue
-            opened = float(info.get("opened_at", "0") or 0)
-            stale = active.with_name(active.name + ".recovering")
-            os.replace(active, stale)
-            builder = EpisodeBuilder(fleet, robot, eid, self.rules)
-            archive = EpisodeArchive(self.root, fleet, robot, eid, opened_at=opened or None,
-                                     flush_interval=self.rules.flush_interval,
-                                     meta={"aggregator": self.source, "recovered_from": active.name})
-            for s in read.samples:
-                if s.stream == "rejected":
-                    archive.add("rejected", s.payload, s.receive_ns, s.publish_ns)
-                    builder.rejected += 1
-                    continue
-                model = STREAM_MODELS.get(s.stream)
-                if model is None:
-                    continue
-                try:
-                    msg = decode(model, s.payload, 1 << 30)
-                except Rejection:
-                    continue
-                archive.add(s.stream, s.payload, s.receive_ns, s.publish_ns)
-                if s.stream != "episode":
-                    builder.add(s.stream, msg)
-            out.append(self._finish(builder, archive, "recovered"))
-            stale.unlink()
-            log.info("recovered %s (%d samples%s)", active, len(read.samples), ", truncated" if read.truncated else "")
-        return out
-
-
-def _ns(t: float) -> int:
-    return max(0, int(t * 1e9))
+    def trajectory_bytes(self, fleet: str, robot: str, episode: str) -> bytes | None:
+        """The archived trajectory JSON of a closed episode, or None."""
+        try:
+            ref = self.closed_index.get((fleet, robot, episode)) or self.layout.find(
+                check_id(fleet), check_id(robot), check_id(episode))
+        except InvalidId:
+            return None
+        if ref is None:
+            return None
+        path = self.layout.trajectory_path(ref)
+        try:
+            return path.read_bytes()
+        except OSError:
+            return None

@@ -1,31 +1,39 @@
-"""The aggregator on Zenoh. Callbacks only enqueue; one processing thread parses, assembles and writes.
+"""The aggregator on the bus: `BusService` wiring for the Zenoh-free `core.Aggregator`.
 
-The bounded queue is the back-pressure point: with `on_full="drop"` (default) a sample that finds it
-full is dropped and reported (counter + one error record per second), with `"block"` the Zenoh callback
-waits, which slows the sender instead. Its depth is published in the status message every second.
+Callbacks only enqueue: robot/humans/objects samples go to the bulk queue; task, env, episode control,
+scores, liveliness and trajectory queries to the priority queue, so a sample flood never drops a control
+message. Priority items are applied in receive order relative to the samples: a control message waits
+(never dropped) until every bulk sample received before it has been processed, so an `end` cannot
+overtake the episode's last samples. Idle timeouts run at the processing position (the receive time of
+the last bulk sample processed while the queue is not empty), so a lagging queue never closes live
+episodes. Bulk-queue overflow is counted and reported as this aggregator's own drop (`queue-full`).
+
+Start: subscribe (scores first), then resume the `.active` episodes of the previous run and queue
+re-announcements of unscored ones. Stop: open episodes stay resumable (`.active`), unless
+`close_on_exit` (then they close with reason `shutdown`).
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections import OrderedDict, deque
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
-from socnav_stream.bus.session import undeclare_all
+from socnav_stream.bus.advanced import CausalOrder
+from socnav_stream.bus.service import BusService, Inbound, Request
 from socnav_stream.wire import keys
-from socnav_stream.wire.codec import encode
-from socnav_stream.wire.messages import ErrorRecord, ServiceStatus
+from socnav_stream.wire.messages import EpisodeClosed, ServiceStatus
 
 log = logging.getLogger("socnav.aggregator")
-STATUS_INTERVAL = 1.0
-_WANTED = frozenset((*keys.STREAMS, "score"))
-TICK = 0.05
+BULK = frozenset(("robot", "humans", "objects"))
+PRIORITY = frozenset(("task", "env", "episode"))
+_KNOWN = 50_000
 
 
 def _fleet_of(key_expr: str) -> str:
@@ -33,212 +41,241 @@ def _fleet_of(key_expr: str) -> str:
     return parts[1] if len(parts) > 2 and parts[0] == keys.ROOT and parts[1] != "**" else "*"
 
 
-class AggregatorService:
-    def __init__(self, session: Any, archive: str | os.PathLike[str], *, key_exprs: Sequence[str] = ("socnav/**",),
+class AggregatorService(BusService):
+    """The aggregator service.
+
+    session: an open Zenoh session; archive: the archive directory; key_exprs: what to ingest (e.g.
+    ``socnav/fleetA/**``); rules: episode rules and budgets; ident: aggregator id; queue_size: bulk queue
+    capacity; on_full: "drop" or "block"; close_on_exit: close open episodes on stop (else they stay
+    resumable); on_closed: optional hook for every closed episode (e.g. the catalogue).
+    """
+
+    def __init__(self, session: Any, archive: Any, *, key_exprs: Sequence[str] = ("socnav/**",),
                  rules: Rules | None = None, ident: str | None = None, queue_size: int = 20000,
-                 on_full: str = "drop") -> None:
-        self.session = session
+                 on_full: str = "drop", close_on_exit: bool = False,
+                 on_closed: Callable[[EpisodeClosed], None] | None = None) -> None:
+        super().__init__(session, role="aggregator", ident=ident, bulk_size=queue_size, on_full=on_full)
         self.key_exprs = list(key_exprs)
-        self.ident = ident or f"agg-{os.getpid()}"
-        keys.check_id(self.ident, "aggregator id")
-        self._jobs: queue.Queue[Any] = queue.Queue()
-        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident,
-                               defer=self._jobs.put)
-        self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=queue_size)
-        self.on_full = on_full
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._decls: list[Any] = []
-        self._known: set[tuple[str, str]] = set()
-        self._dropped_reported = 0.0
-        self._lock = threading.Lock()
+        self.status_keys = ",".join(self.key_exprs)
+        self.close_on_exit = close_on_exit
+        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident, on_closed=on_closed)
+        self.core.counters.update(self.counters)
+        self.counters = self.core.counters
+        self._held: deque[Inbound] = deque()  # control items waiting for the bulk samples received before them
+        self._bulk_pos = float("-inf")
+        self._known: OrderedDict[tuple[str, str], None] = OrderedDict()
+        self._fetches: queue.Queue[str | None] = queue.Queue(maxsize=1000)
+        self._fetcher: threading.Thread | None = None
+        self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
+        self._order = CausalOrder()  # each robot's messages in the order it sent them, across its streams
+        self._order_rx = float("-inf")
 
-    # ------------------------------------------------------------------ zenoh side (callbacks enqueue only)
+    # ------------------------------------------------------------------ declarations
 
-    def _put(self, item: tuple[Any, ...]) -> None:
-        if self.on_full == "block":
-            self.queue.put(item)
-            return
-        try:
-            self.queue.put_nowait(item)
-        except queue.Full:
-            with self._lock:
-                self.core.counters["queue_dropped"] += 1
+    def on_start(self) -> None:
+        """Subscribe (scores before anything is announced), then resume the previous run's episodes."""
+        pri = self.sample_callback("control", priority=True, order=True)
+        scores = self.sample_callback("score", priority=True)
+        bulk = self.sample_callback("sample", order=True)
 
-    def _on_sample(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        if key.rsplit("/", 1)[-1] not in _WANTED:  # errors, announcements, status: not ours to ingest
-            return
-        self._put(("sample", key, sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
+        def route(sample: Any) -> None:  # enqueue only: the leaf decides the queue
+            leaf = str(sample.key_expr).rsplit("/", 1)[-1]
+            if leaf in BULK:
+                bulk(sample)
+            elif leaf in PRIORITY:
+                pri(sample)
+            elif leaf == "score":
+                scores(sample)
 
-    def _on_alive(self, sample: Any) -> None:
-        import zenoh
-
-        parts = str(sample.key_expr).split("/")
-        if len(parts) == 5:
-            self._put(("lost" if sample.kind == zenoh.SampleKind.DELETE else "alive", parts[3], parts[4],
-                       time.monotonic()))
-
-    def _on_query(self, query: Any) -> None:
-        self._put(("query", query))
-
-    def _publish(self, key: str, payload: bytes) -> None:
-        try:
-            self.session.put(key, payload)
-        except Exception as exc:  # a closed session during shutdown
-            log.debug("publish to %s failed: %s", key, exc)
-
-    # ------------------------------------------------------------------ lifecycle
-
-    def start(self) -> AggregatorService:
-        recovered = self.core.recover()
-        if recovered:
-            log.info("recovered %d interrupted episode(s)", len(recovered))
         for kx in self.key_exprs:
-            self._decls.append(self.session.declare_subscriber(kx, self._on_sample))
             fleet = _fleet_of(kx)
-            self._decls.append(self.session.declare_queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory",
-                                                              self._on_query))
-        self._decls.append(self.session.liveliness().declare_subscriber(keys.alive("robot", "**"), self._on_alive))
-        self._decls.append(self.session.liveliness().declare_token(keys.alive("aggregator", self.ident)))
-        self._thread = threading.Thread(target=self._run, name=f"socnav-{self.ident}", daemon=True)
-        self._thread.start()
-        self._maint = threading.Thread(target=self._maintain, name=f"socnav-{self.ident}-archive", daemon=True)
-        self._maint.start()
-        threading.Thread(target=self._fetch_latched, args=(None,), daemon=True).start()
-        return self
+            self.declare(self.session.declare_subscriber(f"{keys.ROOT}/{fleet}/*/episodes/*/score", scores))
+            # zenoh.ext advanced subscriber: misses recovered from the producers' caches, history for a late
+            # or restarted aggregator, unrecoverable misses as "miss" items (bus/advanced.py)
+            self.subscribe_advanced(kx, callback=route, history_age=self.history_age)
+            self.queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory", "query")
+        self.watch_liveliness(keys.alive("robot", "**"))
+        fleets = {_fleet_of(kx) for kx in self.key_exprs}
+        resumed = self.core.start(None if "*" in fleets else fleets)
+        if resumed:
+            log.info("resumed %d open episode(s): %s", len(resumed), ", ".join(resumed[:10]))
+        self._fetcher = threading.Thread(target=self._fetch_loop, name=f"socnav-{self.ident}-latched", daemon=True)
+        self._fetcher.start()
+        for kx in self.key_exprs:
+            for s in ("env", "task"):
+                self._fetch(f"{keys.ROOT}/{_fleet_of(kx)}/*/{s}")
 
-    def _maintain(self) -> None:
-        """Slow archive upkeep (adding scores to finished MCAP files) off the ingest thread."""
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            try:
-                job()
-            except Exception:
-                log.exception("archive maintenance failed")
+    def on_stop(self) -> None:
+        """Release held control messages, then leave open episodes resumable (or close them)."""
+        self._release(float("inf"))
+        if self.close_on_exit:
+            self.core.shutdown("shutdown")
+        else:
+            self.core.suspend()
+        self._fetches.put(None)
+        if self._fetcher is not None:
+            self._fetcher.join(timeout=5)
 
     def close_open(self, reason: str = "shutdown") -> threading.Event:
-        """Close every open episode (on the processing thread, after everything already queued) but keep
+        """Close every open episode (on the processing thread, after what is already queued) but keep
         serving, e.g. to record their scores. The returned event is set once it is done."""
         done = threading.Event()
-        self.queue.put(("close-all", reason, done))
+        self.post("close-all", (reason, done), queue="bulk")  # behind every sample already queued
         return done
 
-    def _fetch_latched(self, robot: tuple[str, str] | None) -> None:
-        """Ask producers' queryables for their latest env and task (late join)."""
-        selectors = ([keys.stream(robot[0], robot[1], s) for s in ("env", "task")] if robot else
-                     [f"{keys.ROOT}/{_fleet_of(kx)}/*/{s}" for kx in self.key_exprs for s in ("env", "task")])
-        for sel in selectors:
-            try:
-                for reply in self.session.get(sel, timeout=2.0):
-                    if reply.ok is not None:
-                        self._put(("latched", str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
-                                   time.monotonic(), time.time_ns()))
-            except Exception as exc:
-                log.debug("latched query %s failed: %s", sel, exc)
+    @property
+    def queue(self) -> _QueueView:
+        """The bulk queue's depth and capacity as `qsize()` / `maxsize` (for benches written against the
+        old single-queue service)."""
+        return _QueueView(self)
 
-    def stop(self, reason: str = "shutdown") -> None:
-        undeclare_all(self._decls)
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=30)
-        self._drain()
-        self.core.shutdown(reason)
-        self._status()
-        if getattr(self, "_maint", None) is not None:
-            self._jobs.put(None)
-            self._maint.join(timeout=120)
+    # ------------------------------------------------------------------ latched env/task (one fetch thread)
 
-    def __enter__(self) -> AggregatorService:
-        return self.start()
+    def _fetch(self, selector: str) -> None:
+        try:
+            self._fetches.put_nowait(selector)
+        except queue.Full:
+            self.counters["latched_fetch_dropped"] = self.counters.get("latched_fetch_dropped", 0) + 1
 
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+    def _fetch_loop(self) -> None:
+        """Ask producers' queryables for their latest env and task (late join), one query at a time."""
+        while True:
+            selector = self._fetches.get()
+            if selector is None:
+                return
+            for key, payload in self.get(selector, timeout=2.0):
+                self.post("latched", key=key, payload=payload)
 
     # ------------------------------------------------------------------ processing thread
 
-    def _run(self) -> None:
-        last_tick = last_status = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                item = self.queue.get(timeout=TICK)
-            except queue.Empty:
-                item = None
-            if item is not None:
-                self._handle(item)
-            now = time.monotonic()
-            if now - last_tick >= TICK:
-                self._safe(self.core.tick, now)
-                last_tick = now
-                self._report_drops(now)
-            if now - last_status >= STATUS_INTERVAL:
-                self._status()
-                last_status = now
+    def _arrange(self, batch: Sequence[Inbound]) -> list[Inbound]:
+        """The batch (plus held items now due) in each robot's send order (`bus.advanced.CausalOrder`); a
+        reported miss releases what waits behind that robot's gap. Receive times are made non-decreasing
+        along that order, so the control hold below keeps it."""
+        now = time.monotonic()
+        ready: list[Inbound] = []
+        for item in batch:
+            if item.kind == "miss":
+                ready += self._order.give_up(item.key, now)
+        ready += self._order.arrange(list(batch), now)
+        for item in ready:
+            if isinstance(item.extra, tuple):
+                if item.rx < self._order_rx:
+                    item.rx = self._order_rx
+                else:
+                    self._order_rx = item.rx
+        return ready
 
-    def _drain(self) -> None:
-        while True:
-            try:
-                self._handle(self.queue.get_nowait())
-            except queue.Empty:
-                return
+    def handle_batch(self, batch: Sequence[Inbound]) -> None:
+        """Apply a batch; control messages in receive order relative to the bulk samples."""
+        core = self.core
+        batch = self._arrange(batch)
+        for item in batch:
+            kind = item.kind
+            if kind == "sample":
+                self._release(item.rx)
+                self._bulk_pos = item.rx
+                self._safe(core.handle_sample, item.key, item.payload, item.rx, item.rx_ns)
+                self._maybe_fetch(item.key)
+            elif kind == "control":
+                self._held.append(item)
+            elif kind == "score":
+                self._safe(core.record_score, item.key, item.payload)
+            elif kind == "latched":
+                self._safe(core.handle_sample, item.key, item.payload, item.rx, item.rx_ns, True)
+            elif kind in ("alive", "lost"):
+                parts = item.key.split("/")
+                if len(parts) == 5:
+                    if kind == "lost":
+                        self._safe(core.robot_lost, parts[3], parts[4], item.rx)
+                    else:
+                        self._safe(core.robot_alive, parts[3], parts[4])
+            elif kind == "miss":  # the transport gave up on `extra` samples of a publisher (key)
+                self._safe(self._miss, item.key, item.extra)
+            elif kind == "query":
+                self._safe(self._answer, item.extra)
+            elif kind == "close-all":
+                self._release(float("inf"))
+                reason, done = item.extra
+                self._safe(core.shutdown, reason)
+                done.set()
+        if self.queue_depth("bulk") == 0:
+            self._release(float("inf"))
 
-    def _safe(self, fn: Any, *args: Any) -> None:
-        try:
-            fn(*args)
-        except Exception:  # a bug must not stop the service: log it and go on with the next sample
-            log.exception("internal error in the aggregator")
+    def _release(self, upto: float) -> None:
+        held = self._held
+        while held and held[0].rx <= upto:
+            item = held.popleft()
+            self._safe(self.core.handle_sample, item.key, item.payload, item.rx, item.rx_ns)
+            self._maybe_fetch(item.key)
 
-    def _handle(self, item: tuple[Any, ...]) -> None:
-        kind = item[0]
-        if kind in ("sample", "latched"):
-            _, key, payload, rx, rx_ns = item
-            parsed = keys.parse(key)
-            if parsed is not None and parsed.kind == "score":
-                self._safe(self.core.record_score, payload)
-                return
-            self._safe(self.core.handle_sample, key, payload, rx, rx_ns, kind == "latched")
-            if parsed is not None and kind == "sample" and (parsed.fleet, parsed.robot) not in self._known:
-                self._known.add((parsed.fleet, parsed.robot))
-                state = self.core.robots.get((parsed.fleet, parsed.robot))
-                if state is not None and state.env is None:
-                    threading.Thread(target=self._fetch_latched, args=((parsed.fleet, parsed.robot),),
-                                     daemon=True).start()
-        elif kind == "close-all":
-            self._safe(self.core.shutdown, item[1])
-            item[2].set()
-        elif kind == "lost":
-            self._safe(self.core.robot_lost, item[1], item[2], item[3])
-        elif kind == "alive":
-            self._safe(self.core.robot_alive, item[1], item[2])
-        elif kind == "query":
-            self._safe(self._answer, item[1])
+    def _maybe_fetch(self, key: str) -> None:
+        parsed = keys.parse(key)
+        if parsed is None:
+            return
+        robot = (parsed.fleet, parsed.robot)
+        if robot in self._known:
+            return
+        state = self.core.robots.get(robot)
+        if state is None:
+            return
+        self._known[robot] = None
+        if len(self._known) > _KNOWN:
+            self._known.popitem(last=False)
+        if state.env is None:
+            for s in ("env", "task"):
+                self._fetch(keys.stream(robot[0], robot[1], s))
 
-    def _answer(self, query: Any) -> None:
-        with query:
-            parsed = keys.parse(str(query.key_expr))
-            if parsed is None or parsed.episode is None:
-                return
-            path = self.core.closed_index.get((parsed.fleet, parsed.robot, parsed.episode))
-            if path is not None and path.exists():
-                query.reply(keys.trajectory(parsed.fleet, parsed.robot, parsed.episode), path.read_bytes())
+    def _miss(self, key: str, count: int) -> None:
+        """Count an unrecoverable transport miss; the sequence gap it leaves is reported as lost (error
+        record, `lost` counter, the episode's `lost_samples`) by the core's gap accounting."""
+        self.core.count("transport_missed", int(count))
+        log.warning("transport: %d sample(s) of %s could not be recovered from the producer's cache", count, key)
 
-    def _report_drops(self, now: float) -> None:
-        dropped = self.core.counters["queue_dropped"]
-        if dropped and now - self._dropped_reported >= 1.0 and dropped != getattr(self, "_last_dropped", 0):
-            self._last_dropped = dropped
-            self._dropped_reported = now
-            rec = ErrorRecord(fleet=None, robot=None, key=",".join(self.key_exprs), kind="queue-full",
-                              reason=f"ingest queue full ({self.queue.maxsize}); {dropped} samples dropped so far",
-                              received_at=time.time(), source=self.ident)
-            log.warning("%s", rec.reason)
-            self._publish(keys.SERVICE_ERRORS, encode(rec))
+    def _publish(self, key: str, payload: bytes) -> None:
+        # announcements can be MBs (inline trajectory): BLOCK, so no fragment is dropped under load
+        self.publish(key, payload, block=key.endswith("/closed"))
+
+    def _answer(self, request: Request) -> None:
+        parsed = keys.parse(request.key)
+        if parsed is None or parsed.episode is None:
+            return
+        data = self.core.trajectory_bytes(parsed.fleet, parsed.robot, parsed.episode)
+        if data is not None:
+            request.reply(keys.trajectory(parsed.fleet, parsed.robot, parsed.episode), data)
+
+    def tick(self, now: float) -> None:
+        """Timeouts at the processing position, flushing, gap reports and re-announcements."""
+        if self._order.waiting():
+            self.handle_batch([])  # items held for a gap or a new robot's history that are now due
+        caught_up = self.queue_depth("bulk") == 0 and not self._held
+        self.core.tick(now if caught_up else min(now, self._bulk_pos))
 
     def status(self) -> ServiceStatus:
-        return ServiceStatus(role="aggregator", id=self.ident, t=time.time(), queue_depth=self.queue.qsize(),
-                             queue_capacity=self.queue.maxsize, open_episodes=self.core.open_episodes(),
-                             counters=dict(self.core.counters), keys=",".join(self.key_exprs))
+        """Queue depths, open episodes and every counter (exported to Prometheus)."""
+        depth = self.queue_depth("bulk")
+        lag = max(0.0, time.monotonic() - self._bulk_pos) if depth and self._bulk_pos > float("-inf") else 0.0
+        counters = dict(self.core.counters)
+        counters["memory_bytes"] = self.core.memory
+        counters["robots_tracked"] = len(self.core.robots)
+        counters["pending_announcements"] = len(self.core.pending)
+        counters["queue_depth_priority"] = self.queue_depth("priority")
+        return ServiceStatus(role="aggregator", id=self.ident, t=time.time(), queue_depth=self.queue_depth(),
+                             queue_capacity=self.queue_capacity(), open_episodes=self.core.open_episodes(),
+                             counters=counters, lag_s=lag, keys=self.status_keys)
 
-    def _status(self) -> None:
-        self._publish(keys.status("aggregator", self.ident), encode(self.status()))
+
+class _QueueView:
+    """`queue.Queue`-like read-only view of a service's bulk queue."""
+
+    def __init__(self, svc: BusService) -> None:
+        self._svc = svc
+
+    def qsize(self) -> int:
+        """Items waiting in the bulk queue."""
+        return self._svc.queue_depth("bulk")
+
+    @property
+    def maxsize(self) -> int:
+        """Bulk queue capacity."""
+        return self._svc.queue_capacity("bulk")

@@ -10,11 +10,9 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from socnav_stream.errors import SocnavError
+from socnav_stream.errors import BusError
 
-
-class BusError(SocnavError):
-    """The Zenoh session could not be opened or configured."""
+__all__ = ["BusError", "config_plugins", "make_config", "open_session", "undeclare_all"]
 
 
 def make_config(
@@ -25,6 +23,13 @@ def make_config(
     config_file: str | None = None,
     extra: dict[str, Any] | None = None,
 ) -> Any:
+    """A `zenoh.Config`: peer by default, multicast scouting off, explicit endpoints only.
+
+    mode: "peer", "client" or "router" (ignored when `config_file` is given: the file says).
+    connect, listen: endpoints such as ``tcp/127.0.0.1:7447``.
+    config_file: a Zenoh JSON5 config file (TLS, credentials, ACL) used as the base.
+    extra: further ``{json5 path: value}`` settings.
+    """
     import zenoh
 
     try:
@@ -71,3 +76,14 @@ def undeclare_all(declarations: list[Any]) -> None:
         except Exception:  # zenoh raises if the session is already closed; nothing is left to release
             pass
     declarations.clear()
+
+
+def config_plugins(config_file: str) -> list[str]:
+    """The plugin names a Zenoh config file enables (an in-process router cannot load any), or []."""
+    import zenoh
+
+    try:
+        plugins = json.loads(zenoh.Config.from_file(config_file).get_json("plugins")) or {}
+    except Exception:  # no plugins section, or unreadable (open_session reports that)
+        return []
+    return sorted(plugins)

@@ -11,7 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from socnav_stream._argtypes import non_negative_int, output_file_problem, positive_float, writable_dir_problem
 from socnav_stream._paths import safe_component
+from socnav_stream._progress import Progress
+from socnav_stream.cli._archive import read_input, validate_input
 from socnav_stream.context import load_table, resolve_context
 from socnav_stream.errors import SocnavError, TrajectoryError
 from socnav_stream.features import FEATURE_NAMES, METRICS, MODES, compute_steps, episode_arrays
@@ -20,7 +23,7 @@ from socnav_stream.features.matrix import normalise, raw_matrix
 from socnav_stream.schemas import check_all, default_dir, write_all
 from socnav_stream.sim import example_trajectory
 from socnav_stream.spec import read_trajectory, write_trajectory
-from socnav_stream.spec.validate import EXIT_CODES, validate_file
+from socnav_stream.spec.validate import EXIT_CODES
 
 
 def _warn(msg: str) -> None:
@@ -37,7 +40,7 @@ def add_context_args(p: argparse.ArgumentParser) -> None:
 def add_mode_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="reference",
                    help="reference: parity with the original pipeline (default); clean: the documented fixes")
-    p.add_argument("--frame-threshold", type=float, default=0.1, help="sub-sampling threshold in s (0.1)")
+    p.add_argument("--frame-threshold", type=positive_float, default=0.1, help="sub-sampling threshold in s (0.1)")
 
 
 def _json_number(v: float) -> float | str | None:
@@ -49,7 +52,7 @@ def _json_number(v: float) -> float | str | None:
 
 
 def _load(path: str) -> Any:
-    return read_trajectory(path, on_warning=lambda i: print(f"socnav: {i.format(path)}", file=sys.stderr))
+    return read_input(path, on_warning=lambda i: print(f"socnav: {i.format(path)}", file=sys.stderr))
 
 
 # ---------------------------------------------------------------- validate
@@ -58,9 +61,14 @@ def cmd_validate(args: argparse.Namespace) -> int:
     worst = 0
     out_dir = Path(args.fix) if args.fix else None
     if out_dir:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        problem = writable_dir_problem(out_dir, "--fix directory")
+        if problem:
+            raise SocnavError(problem)
+    counts: dict[str, int] = {}
+    bar = Progress("validate", total=len(args.files), unit="files", enabled=len(args.files) > 1 and not args.json)
     for path in args.files:
-        report = validate_file(path)
+        bar.advance()
+        report = validate_input(path, strict=args.strict)
         status = report.strict_status() if args.strict else report.status
         worst = max(worst, EXIT_CODES[status])
         if args.json:
@@ -76,6 +84,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
         if out_dir and report.trajectory is not None:
             name = safe_component(Path(path).name, default="trajectory.json")
             write_trajectory(report.trajectory, out_dir / name)
+        counts[status] = counts.get(status, 0) + 1
+    bar.close()
+    if len(args.files) > 1 and not args.json:
+        print(f"{len(args.files)} files: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
     return worst
 
 
@@ -84,6 +96,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_features(args: argparse.Namespace) -> int:
     if not args.output and not args.json:
         raise SocnavError("give --output OUT.npy or --json")
+    if args.output:
+        problem = output_file_problem(args.output)
+        if problem:
+            raise SocnavError(problem)
     traj = _load(args.file)
     table = load_table(args.context_table) if args.context_table else None
     ctx = resolve_context(values=args.context_values, text=args.context,
@@ -159,15 +175,15 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check trajectory files against the SocNav format",
                        description="Exit status: 0 valid, 1 invalid (or warnings with --strict), 2 unreadable.")
-    p.add_argument("files", nargs="+", metavar="FILE")
+    p.add_argument("files", nargs="+", metavar="FILE", help="SocNav trajectory .json or episode .mcap file(s)")
     p.add_argument("--strict", action="store_true", help="treat warnings as errors")
     p.add_argument("--json", action="store_true", help="one JSON report per file")
     p.add_argument("--fix", metavar="OUT_DIR", help="write the canonical form of every readable file here")
-    p.add_argument("--max-issues", type=int, default=50, help="problems printed per file (50)")
+    p.add_argument("--max-issues", type=non_negative_int, default=50, help="problems printed per file (50)")
     p.set_defaults(run=cmd_validate)
 
     p = sub.add_parser("features", help="compute the (steps x 47) SN26 feature matrix of one file")
-    p.add_argument("file", metavar="FILE")
+    p.add_argument("file", metavar="FILE", help="SocNav trajectory .json or episode .mcap file")
     add_context_args(p)
     add_mode_args(p)
     p.add_argument("--output", "-o", metavar="OUT.npy", help="write the float32 matrix here")
@@ -179,7 +195,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("metrics", help="analytic trajectory-level metrics (SN26_SPEC G.3)",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Metrics and their aggregation rules:\n" + rules)
-    p.add_argument("files", nargs="*", metavar="FILE")
+    p.add_argument("files", nargs="*", metavar="FILE", help="SocNav trajectory .json or episode .mcap file(s)")
     p.add_argument("--example", action="store_true", help="include the bundled example episode")
     p.add_argument("--json", action="store_true", help="one JSON object per file")
     add_mode_args(p)

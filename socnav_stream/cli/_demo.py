@@ -1,4 +1,7 @@
-"""`socnav demo`: the whole pipeline in one process on a process-local Zenoh session (no router, no data).
+"""`socnav demo`: the whole pipeline on this machine, with no router and no data (`pipeline.LocalPipeline`).
+
+The Zenoh session is process-local (plus a private Unix socket for the worker process); nothing leaves
+the machine.
 
 Simulated robots publish samples; the aggregator archives episodes into ./socnav-data; the worker scores
 them with the bundled model; every scored episode is printed as a table row. Ctrl-C stops the robots,
@@ -12,11 +15,13 @@ import json
 import logging
 import signal
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from socnav_stream._argtypes import archive_dir, non_negative_float, non_negative_int, positive_int
 from socnav_stream.cli._stream import _rate
 
 COLUMNS = ("robot", "episode", "duration", "close reason", "SN26", "collisions", "min dist")
@@ -33,19 +38,33 @@ def _row(res: dict[str, Any]) -> str:
             f"{(f'{mind:.2f} m' if mind is not None else '-'):>9}")
 
 
+def _show_worker_problems(log_file: Any) -> None:
+    """Print the worker process's warnings and errors (its log is kept out of the table)."""
+    log_file.seek(0)
+    lines = [ln for ln in log_file.read().decode(errors="replace").splitlines()
+             if " WARNING " in ln or " ERROR " in ln or "Traceback" in ln]
+    log_file.close()
+    for line in lines[-10:]:
+        print(f"worker: {line}", file=sys.stderr)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    from socnav_stream.aggregator.service import AggregatorService
-    from socnav_stream.bus import open_session
     from socnav_stream.context.table import demo_table
+    from socnav_stream.pipeline import LocalPipeline
     from socnav_stream.producer.simulate import make_fleet, run_fleet
     from socnav_stream.sn26 import Scorer
     from socnav_stream.wire import keys
-    from socnav_stream.worker.service import WorkerService
 
     logging.getLogger("socnav").setLevel(logging.WARNING)  # the table is the output; keep the log quiet
     archive = Path(args.archive)
-    scorer = Scorer(args.model, context_table=demo_table())
-    session = open_session()  # no endpoints: process-local, nothing leaves this process
+    table = demo_table()
+    scorer = Scorer(args.model, context_table=table)  # also checks the model before anything starts
+    # no router, no network: the session is process-local; the worker runs in its own process, connected
+    # over a private Unix socket (or in this process if that fails)
+    worker_log = tempfile.TemporaryFile()
+    pipe = LocalPipeline(archive, scorer=scorer, model=args.model, context_table=str(table.source),
+                         aggregator_id="demo-aggregator", worker_id="demo-worker", worker_log=worker_log)
+    session = pipe.session
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -61,8 +80,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         printed.set()
 
     sub = session.declare_subscriber(keys.ALL_SCORES, on_score)
-    agg = AggregatorService(session, archive, ident="demo-aggregator").start()
-    worker = WorkerService(session, scorer, ident="demo-worker").start()
+    pipe.start()
+    agg = pipe.aggregator
     info = scorer.info
     print(f"socnav demo: {args.robots} simulated robots for {args.duration:g} s, archive {archive.resolve()}")
     print(f"model {info.model_id} ({info.flavour}) trained on {info.training_data}"
@@ -72,21 +91,32 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"{COLUMNS[6]:>9}")
     fleet = make_fleet(session, args.robots, seed=args.seed, fleet="demo")
     try:
-        run_fleet(fleet, args.duration, rate=args.rate, stop=stop)
+        shown: set[str] = set()
+
+        def show_open(k: int) -> None:  # open episodes get a row at once; their score row follows at close
+            if k % 5:
+                return
+            try:
+                opened = agg.core.open_episodes()
+            except RuntimeError:  # changed while being read by the processing thread: next time
+                return
+            for robot, episode in sorted(opened.items()):
+                if episode not in shown:
+                    shown.add(episode)
+                    with lock:
+                        print(f"{robot.split('/')[-1]:<10} {episode:<30} {'':>8} {'recording...':<18}", flush=True)
+
+        run_fleet(fleet, args.duration, rate=args.rate, stop=stop, on_tick=show_open)
     finally:
         for r in fleet:
             r.producer.close()
-        agg.close_open("demo stopped").wait(30)  # whatever is still open; the worker scores it
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # until every closed episode is scored and its score recorded
-            closed = agg.core.counters["episodes_closed"]
-            if closed and len(results) >= closed and agg.core.counters["scores_recorded"] >= closed:
-                break
-            time.sleep(0.1)
-        agg.stop()
-        worker.stop()
+        pipe.drain(close="demo stopped", timeout=60)  # close what is open; wait until all is scored and recorded
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and len(results) < agg.core.counters["episodes_closed"]:
+            time.sleep(0.05)  # the last rows are on their way to this process's subscriber
         sub.undeclare()
-        session.close()
+        pipe.stop()
+        _show_worker_problems(worker_log)
     with lock:
         n = len(results)
         scored = [r for r in results if r.get("score") is not None]
@@ -94,7 +124,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"{n} episodes archived and scored ({len(scored)} with a score) in {archive.resolve()}")
     mcaps = sorted(archive.rglob("*.mcap"))
     if mcaps:
-        print(f"  e.g. {mcaps[-1]}  (+ the SocNav trajectory .json and .score.<model>.json beside it)")
+        print(f"  e.g. {mcaps[-1]}  (+ the SocNav trajectory .json beside it, score records in .scores/)")
     print("Open an .mcap in Foxglove (https://app.foxglove.dev or the desktop app): File > Open local file;")
     print("each stream is a topic (/robot, /humans, /objects, /task, /env, /episode), the trajectory is an")
     print("attachment and the episode, close reason and score are metadata.")
@@ -104,10 +134,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate, aggregate, archive and score in one process (no router, no data)")
-    p.add_argument("--robots", type=int, default=3)
-    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds (60)")
+    p.add_argument("--robots", type=positive_int, default=3, help="simulated robots (3)")
+    p.add_argument("--duration", type=non_negative_float, default=60.0, help="simulated seconds (60)")
     p.add_argument("--rate", type=_rate, default=1.0, help="1.0 = real time, 4 = four times faster, max")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--archive", default="socnav-data", help="archive directory (./socnav-data)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="scenario seed (0)")
+    p.add_argument("--archive", default="socnav-data", type=archive_dir,
+                   help="archive directory (./socnav-data; created if missing, must be writable)")
     p.add_argument("--model", help="SN26 ONNX model (default: the bundled demo model)")
     p.set_defaults(run=cmd_demo)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.cli._stream import add_bus_args, open_bus
+from socnav_stream._argtypes import positive_float
+from socnav_stream.bus.cli import add_bus_args, open_bus
 
 
 def collect_status(session: Any, wait: float = 1.5) -> dict[str, Any]:
@@ -49,15 +51,21 @@ def collect_status(session: Any, wait: float = 1.5) -> dict[str, Any]:
 
 
 def unscored(archive: Path, model_id: str | None) -> list[str]:
-    from socnav_stream.archive import iter_episodes
+    from socnav_stream.archive import Layout, ScoreStore
 
+    layout = Layout(archive)
+    store = ScoreStore(layout)
     out = []
-    for path in iter_episodes(archive):
-        scores = list(path.parent.glob(f"{path.stem}.score.*.json"))
+    for ref in layout.iter_closed():
+        if not layout.trajectory_path(ref).is_file():
+            continue
+        scores = store.get(ref)
         if model_id:
-            scores = [p for p in scores if p.name == f"{path.stem}.score.{model_id}.json"]
-        if not scores:
-            out.append(str(path.relative_to(archive).with_suffix("")))
+            ok = store.has(ref, model_id)
+        else:
+            ok = any(rec.get("score") is not None for rec in scores.values())
+        if not ok:
+            out.append(ref.name)
     return out
 
 
@@ -69,9 +77,16 @@ def cmd_status(args: argparse.Namespace) -> int:
         session.close()
     if args.archive:
         report["unscored"] = unscored(Path(args.archive), args.model_id)
+    services = {k: v for k, v in report["alive"].items() if k != "robot"}
+    rc = 0
+    if not any(services.values()) and not report["services"]:
+        where = f"at {', '.join(args.connect)}" if args.connect else "without --connect (this process only)"
+        print(f"socnav: warning: no aggregator, worker or exporter is alive {where}: is the router running, and "
+              "do the services use the same --connect?", file=sys.stderr)
+        rc = 1
     if args.json:
         print(json.dumps(report, indent=2))
-        return 0
+        return rc
     alive = report["alive"]
     print("alive:")
     for role in ("robot", "aggregator", "worker", "exporter"):
@@ -90,13 +105,14 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"unscored archived episodes: {len(report['unscored'])}")
         for ep in report["unscored"][:20]:
             print(f"  {ep}")
-    return 0
+    return rc
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("status", help="who is alive, open episodes, queue depths, scoring lag, unscored episodes")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--wait", type=float, default=1.5, help="seconds to listen for status messages (1.5)")
+    p = sub.add_parser("status", help="who is alive, open episodes, queue depths, scoring lag, unscored episodes",
+                       description="Exit status 1 when no service (aggregator, worker, exporter) is alive.")
+    p.add_argument("--json", action="store_true", help="the report as one JSON object")
+    p.add_argument("--wait", type=positive_float, default=1.5, help="seconds to listen for status messages (1.5)")
     p.add_argument("--archive", metavar="DIR", help="also list archived episodes without a score")
     p.add_argument("--model-id", help="with --archive: unscored for this model id (default: no score at all)")
     add_bus_args(p)

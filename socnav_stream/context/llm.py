@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from socnav_stream.context.variables import CONTEXT_VARIABLES, prompt_for
-from socnav_stream.errors import ContextError, LLMConfigError, LLMQuantisationError
+from socnav_stream.errors import ContextError, LLMConfigError, LLMQuantisationError, SocnavError
 
 __all__ = [
     "ENV_API_KEY",
@@ -72,7 +72,7 @@ def _short(text: object, limit: int = 200) -> str:
     return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
-class _Failure(Exception):
+class _Failure(SocnavError):
     """One failed HTTP exchange; `retry` says whether asking again can help."""
 
     def __init__(self, message: str, *, retry: bool = True) -> None:

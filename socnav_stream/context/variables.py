@@ -2,18 +2,9 @@
 
 from __future__ import annotations
 
-CONTEXT_VARIABLES: tuple[str, ...] = (
-    "urgency",
-    "importance",
-    "risk",
-    "distance_from_human",
-    "distance_from_object",
-    "speed",
-    "comfort",
-    "bumping_human",
-    "bumping_object",
-    "predictability",
-)
+from socnav_stream.features.names import CONTEXT_VARIABLES  # defined with the 47 features (layer 0)
+
+__all__ = ["CONTEXT_VARIABLES", "PROMPT_TEMPLATE", "QUERY_PHRASES", "prompt_for"]
 
 QUERY_PHRASES: dict[str, str] = {
     "urgency": "the urgency of the task",

@@ -1,4 +1,9 @@
-"""SN26 per-step features (numpy, vectorised) and the analytic metrics built from the same arrays."""
+"""SN26 per-step features (numpy, vectorised) and the analytic metrics built from the same arrays.
+
+Pipeline: a trajectory → `episode_arrays` (or, from JSON bytes, `fast.parse_episode(...).arrays`) →
+`compute_steps(arrays, mode)` → `feature_matrix(steps, context)` (the GRU's float32 input) and
+`metrics_from_steps(steps)`. `compute_features` and `analytic_metrics` do it in one call.
+"""
 
 from socnav_stream.features.analytic import METRIC_NAMES, METRICS, analytic_metrics, metrics_from_steps
 from socnav_stream.features.arrays import EpisodeArrays, episode_arrays

@@ -18,6 +18,8 @@ from socnav_stream.spec.trajectory import Trajectory
 
 @dataclass(frozen=True)
 class Metric:
+    """One analytic metric: its name, the aggregation rule in words, and the function of the steps."""
+
     name: str
     rule: str
     fn: Callable[[Steps], float]
@@ -122,11 +124,15 @@ METRIC_NAMES: tuple[str, ...] = tuple(m.name for m in METRICS)
 
 
 def metrics_from_steps(steps: Steps) -> dict[str, float]:
+    """Every metric of `METRICS` for already computed steps, by name."""
     return {m.name: m.fn(steps) for m in METRICS}
 
 
 def analytic_metrics(
     trajectory: Trajectory, mode: Mode = "reference", frame_threshold: float = FRAME_THRESHOLD
 ) -> dict[str, float]:
-    """The §G.3 metrics plus duration, path length, speeds and people count, by name."""
+    """The §G.3 metrics plus duration, path length, speeds and people count, by name.
+
+    trajectory: a validated trajectory; mode, frame_threshold: as for `compute_steps`.
+    """
     return metrics_from_steps(compute_steps(episode_arrays(trajectory), mode, frame_threshold))

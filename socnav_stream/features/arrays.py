@@ -28,6 +28,7 @@ class EpisodeArrays:
 
     @property
     def n(self) -> int:
+        """Number of raw frames."""
         return int(self.t.shape[0])
 
     def take(self, idx: np.ndarray) -> EpisodeArrays:
@@ -39,8 +40,11 @@ class EpisodeArrays:
 
 
 def episode_arrays(traj: Trajectory) -> EpisodeArrays:
-    """One pass over the frames into flat Python lists, then a few bulk numpy conversions: per-frame
-    numpy assignments would cost more than all the feature arithmetic."""
+    """The padded arrays of a validated trajectory (raises `EpisodeRejected` for polygon objects).
+
+    One pass over the frames into flat Python lists, then a few bulk numpy conversions: per-frame numpy
+    assignments would cost more than all the feature arithmetic. From JSON bytes, `features.fast` builds
+    the same arrays without the pydantic objects."""
     seq = traj.sequence
     n = len(seq)
     t, robot, goal = [], [], []

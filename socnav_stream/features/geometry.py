@@ -41,40 +41,20 @@ def _point_segment(px, py, ax, ay, bx, by):
 
 
 def _cross(ax, ay, bx, by, px, py):
+    """z of (b - a) × (p - a): > 0 when p is left of the directed line ab."""
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
 
 
-def _proper_crossing(ax, ay, bx, by, cx, cy, dx, dy):
-    """Segments ab and cd cross at an interior point (touching gives distance 0 elsewhere anyway)."""
-    return ((_cross(ax, ay, bx, by, cx, cy) * _cross(ax, ay, bx, by, dx, dy) < 0)
-            & (_cross(cx, cy, dx, dy, ax, ay) * _cross(cx, cy, dx, dy, bx, by) < 0))
-
-
-def segment_segment(ax, ay, bx, by, cx, cy, dx, dy):
-    """Distance between segments ab and cd (0 when they cross)."""
-    d = np.minimum(
-        np.minimum(_point_segment(cx, cy, ax, ay, bx, by)[0], _point_segment(dx, dy, ax, ay, bx, by)[0]),
-        np.minimum(_point_segment(ax, ay, cx, cy, dx, dy)[0], _point_segment(bx, by, cx, cy, dx, dy)[0]),
-    )
-    return np.where(_proper_crossing(ax, ay, bx, by, cx, cy, dx, dy), 0.0, d)
-
-
 def _sector(dx, dy):
+    """Index k of the polygon sector [k·π/32, (k+1)·π/32) that direction (dx, dy) lies in."""
     ang = np.mod(np.arctan2(dy, dx), 2.0 * np.pi)
     return np.floor(ang / _SECTOR).astype(np.int64) % N_VERTS
 
 
 def _vertex(cx, cy, r, k):
+    """Vertex k (counter-clockwise from angle 0) of the 64-gon of centre c and radius r."""
     k = k % N_VERTS
     return cx + r * _UX[k], cy + r * _UY[k]
-
-
-def inside_polygon(px, py, cx, cy, r):
-    """Point in the 64-gon (boundary counts as inside)."""
-    k = _sector(px - cx, py - cy)
-    ax, ay = _vertex(cx, cy, r, k)
-    bx, by = _vertex(cx, cy, r, k + 1)
-    return (_cross(ax, ay, bx, by, px, py) >= 0) | (np.hypot(px - cx, py - cy) <= r * _COS_HALF)
 
 
 def point_polygon_distance(px, py, cx, cy, r):
@@ -87,51 +67,14 @@ def point_polygon_distance(px, py, cx, cy, r):
     return np.where(_cross(ax, ay, bx, by, px, py) >= 0, 0.0, d)
 
 
-def closest_on_polygon(px, py, cx, cy, r):
-    """Closest point of the filled 64-gon to p (p itself when inside)."""
-    k = _sector(px - cx, py - cy)
-    ax, ay = _vertex(cx, cy, r, k)
-    bx, by = _vertex(cx, cy, r, k + 1)
-    _, qx, qy = _point_segment(px, py, ax, ay, bx, by)
-    inside = _cross(ax, ay, bx, by, px, py) >= 0
-    return np.where(inside, px, qx), np.where(inside, py, qy)
-
-
-def segment_polygon_distance(ax, ay, bx, by, cx, cy, r):
-    """Distance from segments ab to the 64-gon (the reference wall distance, before rounding).
-
-    If the polygon vertex that reaches furthest towards the segment's line projects inside the segment,
-    the distance is the line distance minus that reach (0 when the line cuts the polygon there);
-    otherwise the nearest point is at an endpoint. The two vertices closest to the normal direction
-    are both tried, which covers lines parallel to an edge.
-    """
-    ax, ay, bx, by, cx, cy, r = np.broadcast_arrays(ax, ay, bx, by, cx, cy, r)
-    ex, ey = bx - ax, by - ay
-    ee = ex * ex + ey * ey
-    length = np.sqrt(ee)
-    safe = np.where(length > 0, length, 1.0)
-    side = _cross(ax, ay, bx, by, cx, cy) / safe  # signed distance of c from the line (left > 0)
-    # unit normal pointing from c towards the line
-    nx = np.where(side > 0, ey, -ey) / safe
-    ny = np.where(side > 0, -ex, ex) / safe
-    ang = np.mod(np.arctan2(ny, nx), 2.0 * np.pi) / _SECTOR
-    k0 = np.floor(ang).astype(np.int64)
-    line = np.abs(side)
-    best = np.full(line.shape, np.inf)
-    for k in (k0, k0 + 1):
-        vx, vy = _vertex(cx, cy, r, k)
-        reach = (vx - cx) * nx + (vy - cy) * ny
-        with np.errstate(invalid="ignore", divide="ignore"):
-            u = ((vx - ax) * ex + (vy - ay) * ey) / ee
-        ok = (length > 0) & (u >= 0.0) & (u <= 1.0)
-        best = np.where(ok, np.minimum(best, np.maximum(0.0, line - reach)), best)
-    ends = np.minimum(point_polygon_distance(ax, ay, cx, cy, r), point_polygon_distance(bx, by, cx, cy, r))
-    return np.minimum(best, ends)
-
-
 def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """(T, W) distances from static walls to the robot 64-gon at T poses; same rule as
-    `segment_polygon_distance`, with everything that depends only on the wall computed once."""
+    """(T, W) distances from static walls (W, 4: x1, y1, x2, y2) to the robot 64-gon at T poses (centres cx,
+    cy, radii r), before the reference's 0.01 m rounding.
+
+    If the polygon vertex that reaches furthest towards a wall's line projects inside the wall, the distance
+    is the line distance minus that reach (0 when the line cuts the polygon there); otherwise the nearest
+    point is at an endpoint. The two vertices closest to the normal direction are both tried, which covers
+    lines parallel to an edge. Everything that depends only on the wall is computed once."""
     ax, ay, bx, by = (walls[:, i][None, :] for i in range(4))
     ex, ey = bx - ax, by - ay
     ee = ex * ex + ey * ey
@@ -171,30 +114,6 @@ def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r:
         ends = point_polygon_distance(ex_, ey_, cx[t_idx], cy[t_idx], r[t_idx])
         best[t_idx, w_idx] = np.minimum(best[t_idx, w_idx], ends)
     return best
-
-
-def rectangle_corners(ox, oy, angle, length, width):
-    """Corners (…, 4) of a rectangle with `length` along its local x axis, rotated by `angle`."""
-    hl, hw = length / 2.0, width / 2.0
-    lx = np.stack([-hl, hl, hl, -hl], axis=-1)
-    ly = np.stack([-hw, -hw, hw, hw], axis=-1)
-    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
-    return ox[..., None] + lx * c - ly * s, oy[..., None] + lx * s + ly * c
-
-
-def _closest_on_rectangle(px, py, ox, oy, angle, length, width):
-    c, s = np.cos(angle), np.sin(angle)
-    dx, dy = px - ox, py - oy
-    lx, ly = dx * c + dy * s, -dx * s + dy * c
-    lx = np.clip(lx, -length / 2.0, length / 2.0)
-    ly = np.clip(ly, -width / 2.0, width / 2.0)
-    return ox + lx * c - ly * s, oy + lx * s + ly * c
-
-
-def _inside_rectangle(px, py, ox, oy, angle, length, width):
-    c, s = np.cos(angle), np.sin(angle)
-    dx, dy = px - ox, py - oy
-    return (np.abs(dx * c + dy * s) <= length / 2.0) & (np.abs(-dx * s + dy * c) <= width / 2.0)
 
 
 def rectangle_polygon_distance(ox, oy, angle, length, width, cx, cy, r):
@@ -254,13 +173,20 @@ def polygon_polygon_distance(c1x, c1y, r1, c2x, c2y, r2):
 # ----- exact discs (clean mode) -----
 
 def segment_disc_distance(ax, ay, bx, by, cx, cy, r):
+    """Distance from segments ab to discs (centre c, radius r); 0 when they touch."""
     return np.maximum(0.0, _point_segment(cx, cy, ax, ay, bx, by)[0] - r)
 
 
 def rectangle_disc_distance(ox, oy, angle, length, width, cx, cy, r):
-    qx, qy = _closest_on_rectangle(cx, cy, ox, oy, angle, length, width)
+    """Distance from rotated rectangles (centre o, `length` along the local x axis) to discs (c, r)."""
+    co, so = np.cos(angle), np.sin(angle)
+    dx, dy = cx - ox, cy - oy
+    lx = np.clip(dx * co + dy * so, -length / 2.0, length / 2.0)  # closest point, in the rectangle's frame
+    ly = np.clip(-dx * so + dy * co, -width / 2.0, width / 2.0)
+    qx, qy = ox + lx * co - ly * so, oy + lx * so + ly * co
     return np.maximum(0.0, np.hypot(cx - qx, cy - qy) - r)
 
 
 def disc_disc_distance(c1x, c1y, r1, c2x, c2y, r2):
+    """Distance between discs (c1, r1) and (c2, r2); 0 when they touch or overlap."""
     return np.maximum(0.0, np.hypot(c2x - c1x, c2y - c1y) - r1 - r2)

@@ -4,7 +4,19 @@ from __future__ import annotations
 
 import math
 
-from socnav_stream.context.variables import CONTEXT_VARIABLES
+# the 10 context variables (SN26_SPEC §D.1), features 37-46; `context.variables` re-exports this tuple
+CONTEXT_VARIABLES: tuple[str, ...] = (
+    "urgency",
+    "importance",
+    "risk",
+    "distance_from_human",
+    "distance_from_object",
+    "speed",
+    "comfort",
+    "bumping_human",
+    "bumping_object",
+    "predictability",
+)
 
 _PI = math.pi
 _ROBOT = [

@@ -10,7 +10,8 @@ checkpoints were trained on exactly these inputs:
   * object and wall distances against the 64-gon shapely made of the robot disc; walls rounded to 0.01 m;
   * distances use the disc of radius length/2, TTC the half-diagonal sqrt(l² + w²)/2;
   * path efficiency NaN when the robot starts exactly on the goal;
-  * duplicate person ids: TTC velocity from the first entry with that id in the previous kept frame.
+  * duplicate person ids: TTC velocity from the first entry with that id in the previous kept frame;
+  * the float32 rounding points of §B.1 (see ROUNDING below), so the matrix is bit-faithful.
 
 ``clean`` applies the recommended fixes (never use it with a checkpoint trained on reference inputs):
   * frames whose timestamp does not increase are dropped; sub-sampling has a 1e-9 s tolerance;
@@ -18,7 +19,21 @@ checkpoints were trained on exactly these inputs:
   * no +0.1 m on the position threshold;
   * exact discs; one robot radius for distances and TTC (length/2 for circles, half-diagonal otherwise);
   * wall distances are not rounded;
-  * path efficiency is 1 when the robot starts on the goal.
+  * path efficiency is 1 when the robot starts on the goal;
+  * float64 throughout (no float32 rounding before the final cast).
+
+ROUNDING (reference mode, SN26_SPEC §B.1). The reference computes each per-frame quantity with Python
+floats and stores it with `torch.tensor(...)` (float32) before its float64 stages, so each is rounded to
+float32 once and widened back (`round32`): robot x, y, heading (for the goal frame), the velocities and ω
+(after being computed from the raw values), the distance travelled, the goal pose, `pos_threshold + 0.1`
+(after the addition), `angle_threshold`, the human, object and (0.01 m-rounded) wall distances, and the
+context values. Geometry itself is computed from the raw float64 values. TTC, fear and panic are NOT
+rounded, although §B.1 lists them: the shipped reference matrix of the example file has `max_panic` and
+`min_time_to_collision2` at full float64 precision (rounding them breaks 26 of its entries; fear is not
+exercised by that file and follows TTC). Timestamps and raw indices are not rounded either. With these
+points the example's 84 × 47 matrix is reproduced bit for bit (tests/test_features_float32.py); the
+rounding decides edge cases such as a heading of exactly π (float32(π) > π wraps to −π) and
+`angle_threshold = π` (float32(π) > π, so a final heading of π is a success).
 """
 
 from __future__ import annotations
@@ -46,7 +61,17 @@ CLEAN_TOLERANCE = 1e-9
 
 
 def wrap(a: np.ndarray) -> np.ndarray:
+    """Angle wrapped into (-π, π] as atan2(sin a, cos a)."""
     return np.arctan2(np.sin(a), np.cos(a))
+
+
+def round32(a: np.ndarray) -> np.ndarray:
+    """Round float64 values to float32 and widen them back (one reference rounding point, §B.1)."""
+    return np.asarray(a, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+def _same(a: np.ndarray) -> np.ndarray:
+    return a
 
 
 def subsample(t: np.ndarray, threshold: float = FRAME_THRESHOLD, mode: Mode = "reference") -> np.ndarray:
@@ -82,7 +107,11 @@ def accelerations(vx: np.ndarray, vy: np.ndarray, t: np.ndarray) -> tuple[np.nda
 
 @dataclass
 class Steps:
-    """Everything per kept step that the features and the analytic metrics need (unnormalised)."""
+    """Everything per kept step that the features and the analytic metrics need (unnormalised).
+
+    mode: the feature mode that produced it (`raw_matrix` rounds the context in reference mode);
+    path_length: cumulative distance travelled per step (as stored, i.e. float32-rounded in reference mode).
+    """
 
     index: np.ndarray  # raw frame index of each kept step
     n_raw: int
@@ -92,13 +121,17 @@ class Steps:
     people_count: np.ndarray  # (T,) people present at each kept step
     raw_person_ids: np.ndarray  # ids of every person entry of every raw frame (uniqued on demand)
     flags: tuple[str, ...] = ()  # e.g. "path-efficiency-nan"
+    mode: str = "reference"
+    path_length: np.ndarray | None = None  # (T,) cumulative distance travelled (for the pose-noise transform)
 
     @property
     def n(self) -> int:
+        """Number of kept steps."""
         return int(self.t.shape[0])
 
     @property
     def person_ids(self) -> frozenset[float]:
+        """Distinct person ids over all raw frames."""
         return frozenset(np.unique(self.raw_person_ids).tolist())
 
 
@@ -156,9 +189,18 @@ def _match_previous(H, hm, Hp, hpm):
 
 
 def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: float = FRAME_THRESHOLD) -> Steps:
+    """Per-kept-step SN26 quantities of one episode (§B.2–§B.8), unnormalised.
+
+    ep: the episode's padded arrays (`episode_arrays` or `spec.fast.read_episode`).
+    mode: "reference" (bit-faithful to the reference, float32 rounding points of §B.1 included) or "clean".
+    frame_threshold: the sub-sampling interval τ in seconds (§B.2).
+    Raises `EpisodeRejected` for episodes that cannot be scored (§B.13).
+    """
     if mode not in MODES:
         raise ValueError(f"unknown feature mode {mode!r} (use one of {', '.join(MODES)})")
     clean = mode == "clean"
+    # reference mode stores every stage-2 quantity with torch.tensor (float32) and widens it back (§B.1)
+    f32 = _same if clean else round32
     if ep.n == 0:
         raise EpisodeRejected("empty sequence: an episode needs at least 2 frames")
     if clean:
@@ -180,16 +222,18 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     dt_v = ep.t[kept] - ep.t[ref]
     dt_v[0] = np.inf  # t_0 - (-inf): all velocities of the first step are exactly 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        vx = (rx - ep.robot[ref, 0]) / dt_v
-        vy = (ry - ep.robot[ref, 1]) / dt_v
-        va = wrap(ra - ep.robot[ref, 2]) / dt_v
-    travelled = np.hypot(rx - ep.robot[pk, 0], ry - ep.robot[pk, 1])
+        vx = f32((rx - ep.robot[ref, 0]) / dt_v)
+        vy = f32((ry - ep.robot[ref, 1]) / dt_v)
+        va = f32(wrap(ra - ep.robot[ref, 2]) / dt_v)
+    travelled = f32(np.hypot(rx - ep.robot[pk, 0], ry - ep.robot[pk, 1]))
 
-    # goal frame (§B.7); ω is unchanged
+    # goal frame (§B.7), on the stored (rounded) poses; ω is unchanged
+    grx, gry, gra = f32(rx), f32(ry), f32(ra)
+    gx, gy, ga = f32(gx), f32(gy), f32(ga)
     c, s = np.cos(-ga), np.sin(-ga)
-    dx, dy = rx - gx, ry - gy
+    dx, dy = grx - gx, gry - gy
     gfx, gfy = dx * c - dy * s, dx * s + dy * c
-    gfa = wrap(ra - ga)
+    gfa = wrap(gra - ga)
     gvx, gvy = vx * c - vy * s, vx * s + vy * c
     ax, ay = accelerations(gvx, gvy, t)
 
@@ -206,7 +250,7 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     hm = ep.people_mask[kept]
     hx, hy = H[..., 1], H[..., 2]
     d_centre = np.hypot(hx - rx[:, None], hy - ry[:, None])
-    d_h = np.maximum(0.0, d_centre - (r_dist[:, None] + HUMAN_RADIUS))
+    d_h = f32(np.maximum(0.0, d_centre - (r_dist[:, None] + HUMAN_RADIUS)))
     dt_k = t - ep.t[pk]
     moving = dt_k > 0
     safe_dt = np.where(moving, dt_k, 1.0)
@@ -218,6 +262,7 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
     found &= moving[:, None]
     vhx = np.where(found, (hx - px_prev) / safe_dt[:, None], 0.0)
     vhy = np.where(found, (hy - py_prev) / safe_dt[:, None], 0.0)
+    # not rounded: the reference matrix shows TTC and panic at full float64 precision (see ROUNDING)
     ttc, fear, panic = _ttc(hx - rx[:, None], hy - ry[:, None], vrx[:, None] - vhx, vry[:, None] - vhy,
                             r_ttc[:, None])
 
@@ -253,7 +298,7 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
             if rect.any():
                 d_o[rect] = geo.rectangle_polygon_distance(ox[rect], oy[rect], oa[rect], ol[rect], ow[rect],
                                                            cx_[rect], cy_[rect], rr_[rect])
-        np.minimum.at(dist_obj, k_idx, d_o)
+        np.minimum.at(dist_obj, k_idx, f32(d_o))
 
     # walls
     W = ep.walls
@@ -262,18 +307,20 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
             a = [W[None, :, i] for i in range(4)]
             d_w = geo.segment_disc_distance(*a, rx[:, None], ry[:, None], r_dist[:, None])
         else:
-            d_w = np.round(geo.walls_polygon_distance(W, rx, ry, r_dist), 2)
+            d_w = f32(np.round(geo.walls_polygon_distance(W, rx, ry, r_dist), 2))
         dist_wall = d_w.min(axis=1)
     else:
         dist_wall = np.full(T, inf)
 
     # goal, success, path (§B.8, §B.11)
-    th_p = gpos if clean else gpos + POS_THRESHOLD_OFFSET
+    th_p = gpos if clean else f32(gpos + POS_THRESHOLD_OFFSET)
+    gang = f32(gang)
     dist_goal = np.sqrt(gfx * gfx + gfy * gfy)
     success = (dist_goal < th_p) & (np.abs(wrap(gfa - 0.0)) < gang)
     flags: list[str] = []
+    path_length = np.cumsum(travelled)
     with np.errstate(invalid="ignore", divide="ignore"):
-        path_eff = np.clip(dist_goal[0] / np.cumsum(travelled), 0.0, 1.0)
+        path_eff = np.clip(dist_goal[0] / path_length, 0.0, 1.0)
     if np.isnan(path_eff).any():
         if clean:
             path_eff = np.where(np.isnan(path_eff), 1.0, path_eff)
@@ -305,4 +352,5 @@ def compute_steps(ep: EpisodeArrays, mode: Mode = "reference", frame_threshold: 
         "goal_pos_threshold": th_p, "goal_angle_threshold": gang.astype(float),
     }
     ids = ep.people[..., 0][ep.people_mask]
-    return Steps(kept, n_raw, t, np.stack([rx, ry, ra], axis=1), values, hm.sum(axis=1), ids, tuple(flags))
+    return Steps(kept, n_raw, t, np.stack([rx, ry, ra], axis=1), values, hm.sum(axis=1), ids, tuple(flags), mode,
+                 path_length)

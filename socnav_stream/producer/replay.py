@@ -29,8 +29,15 @@ def replay_trajectory(producer: Producer, traj: Trajectory, *, rate: float | Non
                       episode: str | None = None, context: str | None = None, t_offset: float = 0.0) -> int:
     """Publish one episode: environment, task, start, then per frame humans, objects and robot, then end.
 
-    `rate` scales real time (2.0 = twice as fast); None sends as fast as possible. Timestamps are the
-    file's (plus `t_offset`), so the aggregator rebuilds the same frames. Returns frames sent."""
+    producer: the `Producer` to send with (its fleet and robot ids name the keys).
+    traj: the trajectory (`spec.read_trajectory(path)`); a changed goal pose is sent as a new task sample.
+    rate: speed relative to real time (2.0 = twice as fast); None sends as fast as possible.
+    task_id: task id of the task messages.
+    episode: episode id for the start control (None: the aggregator names it).
+    context: context description for the task (default: the file's `context_description`).
+    t_offset: seconds added to every timestamp (the file's own otherwise, so the aggregator rebuilds the
+        same frames), e.g. to send one file twice as two episodes.
+    Returns the number of frames sent."""
     if not traj.sequence:
         return 0
     ctx = context if context is not None else traj.context_description
@@ -64,6 +71,11 @@ def replay_trajectory(producer: Producer, traj: Trajectory, *, rate: float | Non
 
 
 def replay_paths(producer: Producer, paths: list[Path], **kw: object) -> int:
+    """Replay trajectory files one after another (one episode each); returns the frames sent.
+
+    producer: the `Producer` to send with. paths: SocNav trajectory JSON files.
+    kw: passed to `replay_trajectory` (rate, task_id, episode, context, t_offset).
+    """
     total = 0
     for p in paths:
         total += replay_trajectory(producer, read_trajectory(p), **kw)  # type: ignore[arg-type]

@@ -22,6 +22,13 @@ from socnav_stream.sim.scenario import Scenario, Simulation
 
 @dataclass
 class SimulatedRobot:
+    """One simulated robot: a `Simulation` publishing through its own `Producer` (built by `make_fleet`).
+
+    producer: where its samples go. sim: the running simulation. rng: the random source for new tasks.
+    contexts: context descriptions new tasks draw from. epoch: wall time (s) of simulation time 0.
+    tasks_done: tasks finished so far (success or timeout).
+    """
+
     producer: Producer
     sim: Simulation
     rng: np.random.Generator
@@ -62,6 +69,13 @@ class SimulatedRobot:
 
 def make_fleet(session: Any, robots: int, *, seed: int = 0, fleet: str = "sim", contexts: list[str] | None = None,
                epoch: float | None = None) -> list[SimulatedRobot]:
+    """Build `robots` simulated robots, each with its own scenario and `Producer` on `session`.
+
+    session: an open Zenoh session. robots: how many (named robot000, robot001, ...).
+    seed: seeds the scenarios and task draws (same seed, same fleet). fleet: the fleet id of every robot.
+    contexts: context descriptions to draw tasks from (default: every context of the bundled table).
+    epoch: wall time (s) of simulation time 0 (default: now), so timestamps look live.
+    """
     contexts = contexts or sorted(demo_table().rows)
     epoch = time.time() if epoch is None else epoch
     out = []
@@ -75,8 +89,12 @@ def make_fleet(session: Any, robots: int, *, seed: int = 0, fleet: str = "sim", 
 
 def run_fleet(fleet: list[SimulatedRobot], duration: float, *, rate: float | None = 1.0,
               stop: threading.Event | None = None, on_tick: Callable[[int], None] | None = None) -> int:
-    """Step every robot at the simulation's 10 Hz for `duration` simulated seconds; `rate` scales real
-    time (None: as fast as possible). Returns ticks run. Ends the open tasks with 'simulation stopped'."""
+    """Step every robot at the simulation's 10 Hz for `duration` simulated seconds; returns ticks run.
+
+    fleet: the robots (`make_fleet`). duration: simulated seconds.
+    rate: speed relative to real time (None: as fast as possible).
+    stop: set it to stop early (checked every tick). on_tick: called with the tick index after each tick.
+    Ends the open tasks with 'simulation stopped'."""
     if not fleet:
         return 0
     dt = fleet[0].sim.dt

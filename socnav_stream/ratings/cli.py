@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from socnav_stream._argtypes import fraction, non_negative_float, non_negative_int, positive_int
 from socnav_stream.ratings.controls import load_design
 
 
@@ -125,7 +126,7 @@ def register(sub: Any) -> None:
     q = rsub.add_parser("quality", help="validity filter, κ_intra, inter-rater κ matrix and consistency map",
                         description="Parse every *.json rater file (sorted), apply the validity filter and "
                                     "report κ_intra and the inter-rater quadratic-weighted κ matrix.")
-    q.add_argument("ratings_dir", metavar="RATINGS_DIR")
+    q.add_argument("ratings_dir", metavar="RATINGS_DIR", help="directory of rater *.json files")
     q.add_argument("--out", metavar="DIR", help="write consistency_matrix.png and quality.json here")
     q.add_argument("--json", action="store_true", help="print the report as one JSON object")
     _add_design(q)
@@ -135,7 +136,7 @@ def register(sub: Any) -> None:
                         description="Keep rater i iff κ_intra > 0.1 and κ(c_i, consensus) > 0.2, the consensus "
                                     "being the mean over raters with κ_intra > 0.4 (all strict; NaN fails). "
                                     "Kept files are copied unchanged.")
-    s.add_argument("ratings_dir", metavar="RATINGS_DIR")
+    s.add_argument("ratings_dir", metavar="RATINGS_DIR", help="directory of rater *.json files")
     s.add_argument("--out", metavar="DIR", required=True, help="directory for the kept rater files")
     s.add_argument("--overwrite", action="store_true",
                    help="allow a non-empty --out (its *.json files are removed first)")
@@ -143,7 +144,7 @@ def register(sub: Any) -> None:
     s.add_argument("--intra-high", type=float, default=0.4, help="κ_intra above which a rater forms the consensus")
     s.add_argument("--intra-low", type=float, default=0.1, help="minimum κ_intra (strict) to be kept")
     s.add_argument("--inter", type=float, default=0.2, help="minimum κ to the consensus (strict) to be kept")
-    s.add_argument("--tolerance", type=float, default=1e-9,
+    s.add_argument("--tolerance", type=non_negative_float, default=1e-9,
                    help="a κ within this of a threshold counts as equal and fails (0: bare float '>')")
     _add_design(s)
     s.set_defaults(run=cmd_select)
@@ -172,10 +173,11 @@ def register(sub: Any) -> None:
     sp.add_argument("data_dir", metavar="DATA_DIR", help="labelled root (with trajectory_variants.json)")
     sp.add_argument("--out", metavar="DIR", help="where to write the split files (default: DATA_DIR)")
     sp.add_argument("--root", metavar="DIR", help="paths are written relative to this (default: DATA_DIR's parent)")
-    sp.add_argument("--seed", type=int, help="shuffle seed (default: a fresh random seed, recorded in split.json)")
-    sp.add_argument("--train", type=float, default=0.9, help="fraction of groups for training (0.9)")
-    sp.add_argument("--val", type=float, default=0.05, help="fraction of groups for validation (0.05)")
+    sp.add_argument("--seed", type=non_negative_int,
+                    help="shuffle seed (default: a fresh random seed, recorded in split.json)")
+    sp.add_argument("--train", type=fraction, default=0.9, help="fraction of groups for training (0.9)")
+    sp.add_argument("--val", type=fraction, default=0.05, help="fraction of groups for validation (0.05)")
     sp.add_argument("--stratify", action="store_true", help="stratify by group mean label (NP bins)")
-    sp.add_argument("--bins", type=int, default=5, help="number of linspace(0, 1, bins) edges for --stratify")
+    sp.add_argument("--bins", type=positive_int, default=5, help="number of linspace(0, 1, bins) edges for --stratify")
     sp.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     sp.set_defaults(run=cmd_split)

@@ -1,21 +1,7 @@
-"""Errors of the rating tools. They extend the project's hierarchy so the CLI prints them as one line."""
+"""Errors of the rating tools: they live in `socnav_stream.errors` (one hierarchy); re-exported here."""
 
 from __future__ import annotations
 
-from socnav_stream.errors import RatingsError, SocnavError
+from socnav_stream.errors import ControlDesignError, DatasetError, MissingDependencyError, OutputNotEmptyError
 
-
-class ControlDesignError(RatingsError):
-    """A control-design JSON file is malformed or inconsistent (duplicate positions, dangling repeats...)."""
-
-
-class MissingDependencyError(SocnavError):
-    """An optional analysis dependency (scikit-learn, matplotlib) is not installed."""
-
-
-class OutputNotEmptyError(SocnavError):
-    """The output directory already holds files and overwriting was not requested."""
-
-
-class DatasetError(SocnavError):
-    """A trajectories/labelled dataset directory cannot be used (missing, unreadable variants file...)."""
+__all__ = ["ControlDesignError", "DatasetError", "MissingDependencyError", "OutputNotEmptyError"]

@@ -70,11 +70,6 @@ def answer_map(rater: RaterFile) -> dict[int, float]:
     return dict(sorted(out.items()))
 
 
-def make_rater(file: RaterFile, name: str, path: str | os.PathLike[str] | None = None) -> Rater:
-    """Wrap an already parsed file (tests and in-memory callers)."""
-    return Rater(name, Path(path) if path is not None else Path(f"{name}.json"), file, answer_map(file))
-
-
 def rater_files(ratings_dir: str | os.PathLike[str]) -> list[Path]:
     """Every `*.json` regular file in the directory, in sorted file-name order (§F.2)."""
     d = Path(ratings_dir)

@@ -7,8 +7,8 @@ advances it one tick (for a live bus); `run_episode(scenario)` returns a whole S
 from socnav_stream.sim.controllers import CONTROLLER_NAMES, CONTROLLERS, Controller, Observation, make_controller
 from socnav_stream.sim.example import example_trajectory
 from socnav_stream.sim.people import PERSON_KINDS, Crowd, PersonSpec
-from socnav_stream.sim.scenario import Scenario, SimFrame, Simulation, Task, run_episode, trajectory_dict
-from socnav_stream.sim.world import Door, Furniture, Goal, Partition, Room, World, random_furniture
+from socnav_stream.sim.scenario import Scenario, SimFrame, SimTask, Simulation, run_episode, trajectory_dict
+from socnav_stream.sim.world import Door, Furniture, Partition, Room, SimGoal, World, random_furniture
 
 __all__ = [
     "CONTROLLERS",
@@ -18,15 +18,15 @@ __all__ = [
     "Crowd",
     "Door",
     "Furniture",
-    "Goal",
     "Observation",
     "Partition",
     "PersonSpec",
     "Room",
     "Scenario",
     "SimFrame",
+    "SimGoal",
+    "SimTask",
     "Simulation",
-    "Task",
     "World",
     "example_trajectory",
     "make_controller",

@@ -25,7 +25,7 @@ import numpy as np
 
 from socnav_stream.sim._geometry import wrap
 from socnav_stream.sim.people import PERSON_RADIUS
-from socnav_stream.sim.world import Goal, World
+from socnav_stream.sim.world import SimGoal, World
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class Observation:
     v: float
     w: float
     radius: float
-    goal: Goal
+    goal: SimGoal
     people: np.ndarray  # (N, 4)
     people_ids: tuple[int, ...]
     world: World

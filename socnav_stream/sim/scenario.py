@@ -22,7 +22,7 @@ import numpy as np
 from socnav_stream.sim._geometry import segments_cross, wrap
 from socnav_stream.sim.controllers import CONTROLLER_NAMES, Controller, Observation, make_controller
 from socnav_stream.sim.people import PERSON_RADIUS, Crowd, PersonSpec
-from socnav_stream.sim.world import Furniture, Goal, Room, World, random_furniture
+from socnav_stream.sim.world import Furniture, Room, SimGoal, World, random_furniture
 
 V_MIN, V_MAX, W_MAX = -0.3, 1.6, 2.5
 ROBOT_SLOW_SPEED = 0.4  # a crosser whose robot never comes sets off after the time a slow robot would need
@@ -45,7 +45,7 @@ def _point_along(pts: list[tuple[float, float]], s: float) -> tuple[tuple[float,
 
 
 def _random_goal(rng: np.random.Generator, world: World, start: tuple[float, float], radius: float,
-                 keep_away: list[tuple[float, float, float]]) -> Goal | None:
+                 keep_away: list[tuple[float, float, float]]) -> SimGoal | None:
     """A goal far enough from the start, with random tolerances (half the time orientation is free)."""
     xmin, ymin, xmax, ymax = world.room.bounds
     far = max(3.0, 0.4 * math.hypot(xmax - xmin, ymax - ymin))
@@ -56,7 +56,7 @@ def _random_goal(rng: np.random.Generator, world: World, start: tuple[float, flo
     else:
         return None
     angle_threshold = math.pi if rng.random() < 0.5 else round(float(rng.uniform(0.3, 1.2)), 3)
-    return Goal(round(p[0], 3), round(p[1], 3), round(float(rng.uniform(-math.pi, math.pi)), 4),
+    return SimGoal(round(p[0], 3), round(p[1], 3), round(float(rng.uniform(-math.pi, math.pi)), 4),
                 round(float(rng.uniform(0.2, 0.5)), 2), angle_threshold)
 
 
@@ -84,7 +84,7 @@ def _crossing(rng: np.random.Generator, world: World, route: list[tuple[float, f
     return None
 
 
-def _people(rng: np.random.Generator, world: World, start: tuple[float, float], goal: Goal, radius: float,
+def _people(rng: np.random.Generator, world: World, start: tuple[float, float], goal: SimGoal, radius: float,
             route: list[tuple[float, float]], horizon: float) -> list[PersonSpec]:
     """Groups, walkers, crossers and transients, scaled to the room's area (now and then one or nobody)."""
     room = world.room
@@ -171,7 +171,7 @@ class Scenario:
     furniture: tuple[Furniture, ...]
     people: tuple[PersonSpec, ...]
     robot_start: tuple[float, float, float]
-    goal: Goal
+    goal: SimGoal
     controller: str = "careful"
     context: str | None = None
     robot_diameter: float = 0.5
@@ -246,11 +246,11 @@ class SimFrame:
 
 
 @dataclass
-class Task:
+class SimTask:
     """One go-to task of a simulation; `outcome` is None while running, else success/timeout/aborted."""
 
     index: int
-    goal: Goal
+    goal: SimGoal
     context: str | None
     start_time: float
     max_duration: float
@@ -284,7 +284,7 @@ class Simulation:
                                                         np.random.default_rng([scenario.seed, 3]))
         x, y, a = scenario.robot_start
         self.robot = _Robot(x, y, a, scenario.robot_diameter / 2)
-        self.task = Task(0, scenario.goal, scenario.context, 0.0, scenario.max_duration)
+        self.task = SimTask(0, scenario.goal, scenario.context, 0.0, scenario.max_duration)
         self.tick = 0
         self.done = False
         self._started = False
@@ -362,7 +362,7 @@ class Simulation:
             task.outcome, task.end_time, self.done = ("success" if ok else "timeout"), self.time, True
 
     def new_task(self, rng: np.random.Generator, contexts: list[str] | None = None,
-                 max_duration: float | None = None, controller: str | None = None) -> Task:
+                 max_duration: float | None = None, controller: str | None = None) -> SimTask:
         """Start the next go-to task from where the robot is; people keep moving (live runs).
 
         A new goal and tolerances are drawn from `rng`, and a context from `contexts` (else the pool given
@@ -383,7 +383,7 @@ class Simulation:
         budget = max_duration if max_duration is not None else _time_budget(_polyline_length(route))
         pool = contexts if contexts is not None else self.contexts
         context = str(pool[int(rng.integers(len(pool)))]) if pool else self.task.context
-        self.task = Task(self.task.index + 1, goal, context, self.time, budget)
+        self.task = SimTask(self.task.index + 1, goal, context, self.time, budget)
         if rng.random() < 0.5 and (cross := _crossing(rng, self.world, route)) is not None:
             self.crowd.assign_crossing(cross[0], cross[1])
         if self.world.room.entrances and rng.random() < 0.5 and len(self.crowd.agents) + len(self.crowd.pending) < 16:

@@ -23,7 +23,7 @@ _SQRT2 = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
-class Goal:
+class SimGoal:
     """A go-to goal pose with its success tolerances (angle_threshold >= pi: orientation does not matter)."""
 
     x: float

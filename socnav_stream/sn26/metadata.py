@@ -13,16 +13,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from socnav_stream.context.variables import CONTEXT_VARIABLES
-from socnav_stream.errors import SocnavError
+from socnav_stream.errors import ModelError
 from socnav_stream.features.names import FEATURE_NAMES
 
 FORMAT_VERSION = "1"
 FLAVOUR_GRU = "sn26-gru"
 PREFIX = "socnav."
-
-
-class ModelError(SocnavError):
-    """A model file is missing, unreadable, or does not match this package's feature pipeline."""
 
 
 @dataclass(frozen=True)
@@ -36,6 +32,9 @@ class ModelInfo:
     source: str = ""
     architecture: dict[str, Any] = field(default_factory=dict)
     model_id: str = ""
+    # the context table the model was trained with, as JSON {"source": ..., "rows": {context: [10 values]}}
+    # ("" for models exported before tables were recorded: then the caller must give one)
+    context_table: str = ""
 
     @property
     def human_aligned(self) -> bool:
@@ -60,6 +59,8 @@ class ModelInfo:
         }
         if self.model_id:
             props["model_id"] = self.model_id
+        if self.context_table:
+            props["context_table"] = self.context_table
         return {PREFIX + k: v for k, v in props.items()}
 
     @classmethod
@@ -78,9 +79,26 @@ class ModelInfo:
                 source=p.get("source", ""),
                 architecture=json.loads(p.get("architecture", "{}")),
                 model_id=p.get("model_id", ""),
+                context_table=p.get("context_table", ""),
             )
         except (KeyError, ValueError, TypeError) as exc:
             raise ModelError(f"{where}: malformed socnav metadata ({type(exc).__name__}: {exc})") from None
+
+    def table(self) -> Any:
+        """The recorded context table as a `context.table.ContextTable`, or None when none is recorded."""
+        if not self.context_table:
+            return None
+        from socnav_stream.context.table import parse_json
+
+        data = json.loads(self.context_table)
+        rows = {k: dict(zip(CONTEXT_VARIABLES, v, strict=True)) for k, v in data["rows"].items()}
+        return parse_json(json.dumps(rows), f"{data.get('source', 'table')} (recorded in model {self.model_id})")
+
+    @staticmethod
+    def record_table(table: Any) -> str:
+        """The `context_table` value for a `ContextTable`."""
+        return json.dumps({"source": str(table.source), "rows": {k: list(v) for k, v in table.rows.items()}},
+                          sort_keys=True)
 
     def check_compatible(self, where: str = "model") -> None:
         """Refuse models this package cannot feed correctly."""

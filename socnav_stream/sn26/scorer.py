@@ -2,6 +2,11 @@
 
 Runtime path only: numpy + onnxruntime, never torch. One onnxruntime session per (model file, threads)
 per process, shared by every `Scorer`, because sessions are large and thread-safe to `run`.
+
+An episode can be given as a validated `Trajectory`, as the trajectory file's JSON bytes, or as an
+already parsed `features.fast.ParsedEpisode`. Bytes take the fast reader (msgspec → arrays, no pydantic
+object per frame; same validation rules and the same error messages), which is what the worker, `socnav
+score` and the trainer's loader use.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from socnav_stream.context.table import ContextTable
 from socnav_stream.errors import SocnavError
 from socnav_stream.features.analytic import metrics_from_steps
 from socnav_stream.features.arrays import episode_arrays
+from socnav_stream.features.fast import ParsedEpisode, parse_episode
 from socnav_stream.features.matrix import feature_matrix
 from socnav_stream.features.names import FEATURE_NAMES
 from socnav_stream.features.steps import compute_steps
@@ -29,6 +35,7 @@ from socnav_stream.spec.trajectory import Trajectory
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "sn26-demo.onnx"
 ContextArg = str | ResolvedContext | Sequence[float] | None
+Episode = Trajectory | ParsedEpisode | bytes
 
 _SESSIONS: dict[tuple[str, int], Any] = {}
 _LOCK = threading.Lock()
@@ -55,7 +62,12 @@ def _session(path: Path, threads: int) -> Any:
 
 @dataclass
 class Score:
-    """One episode's result. `value` is None when the episode could not be scored (`error` says why)."""
+    """One episode's result. `value` is None when the episode could not be scored (`error` says why).
+
+    value: the SN26 score in (0, 1); model_id, flavour, training_data, feature_mode: the model's metadata;
+    steps: kept steps after sub-sampling; context: the resolved context and where it came from;
+    metrics: the analytic metrics of the same steps (`features.METRIC_NAMES`); name: the caller's label.
+    """
 
     value: float | None
     model_id: str
@@ -70,9 +82,11 @@ class Score:
 
     @property
     def ok(self) -> bool:
+        """Whether the episode was scored."""
         return self.error is None
 
     def as_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (non-finite metrics become None), as `socnav score --json` prints it."""
         def num(v: float) -> float | None:
             return v if np.isfinite(v) else None
 
@@ -98,7 +112,15 @@ class _Prepared:
 
 
 class Scorer:
-    """Scores trajectories with an SN26 ONNX model (the bundled demo model when `model_path` is None)."""
+    """Scores episodes with an SN26 ONNX model on onnxruntime.
+
+    model_path: the ONNX model (None: the bundled demo model); its metadata fixes the feature mode and τ.
+    threads: onnxruntime intra-op threads (1 keeps scoring on one core).
+    context_table: context string → 10 values table used for contexts given as text or found in files.
+    quantiser: optional LLM quantiser for contexts missing from the table (`context.llm.LLMQuantiser`).
+    max_batch: most episodes per GRU run; `score_many` groups episodes of similar length up to this size.
+    Raises `ModelError` when the file is missing, not loadable or not an SN26 model.
+    """
 
     def __init__(
         self,
@@ -130,7 +152,13 @@ class Scorer:
 
     # ------------------------------------------------------------------ preparation
 
-    def resolve(self, trajectory: Trajectory, context: ContextArg) -> ResolvedContext:
+    def resolve(self, trajectory: Trajectory | ParsedEpisode, context: ContextArg) -> ResolvedContext:
+        """The 10 context values for an episode.
+
+        trajectory: the episode (its `context_description` is the fallback when `context` is None).
+        context: a context string (looked up in the table, then the quantiser), 10 values, or a
+        `ResolvedContext`. Raises `ContextError` when it cannot be resolved.
+        """
         if isinstance(context, ResolvedContext):
             return context
         if context is not None and not isinstance(context, str):
@@ -138,13 +166,21 @@ class Scorer:
         return resolve_context(text=context, file_context=trajectory.context_description,
                                table=self.context_table, quantiser=self.quantiser)
 
-    def prepare(self, trajectory: Trajectory, context: ContextArg = None, name: str = "") -> _Prepared:
+    def prepare(self, episode: Episode, context: ContextArg = None, name: str = "") -> _Prepared:
+        """Features of one episode (no inference); problems end up in `.score.error`, never raised.
+
+        episode: a `Trajectory`, the file's JSON bytes, or a `ParsedEpisode`.
+        context: as for `resolve`. name: copied into the `Score`.
+        """
         base = Score(None, self.info.model_id, self.info.flavour, self.info.training_data,
                      self.info.feature_mode, name=name)
         try:
-            ctx = self.resolve(trajectory, context)
+            if isinstance(episode, bytes | bytearray | memoryview):
+                episode = parse_episode(bytes(episode), name or "<input>")
+            arrays = episode.arrays if isinstance(episode, ParsedEpisode) else episode_arrays(episode)
+            ctx = self.resolve(episode, context)
             base.context = ctx
-            steps = compute_steps(episode_arrays(trajectory), self.info.feature_mode,  # type: ignore[arg-type]
+            steps = compute_steps(arrays, self.info.feature_mode,  # type: ignore[arg-type]
                                   self.info.frame_threshold)
             base.steps = steps.n
             base.metrics = metrics_from_steps(steps)
@@ -163,7 +199,7 @@ class Scorer:
     # ------------------------------------------------------------------ inference
 
     def infer(self, matrices: Sequence[np.ndarray]) -> np.ndarray:
-        """Scores for (T_i, 47) float32 matrices, batched by similar length."""
+        """Scores for (T_i, 47) float32 matrices, in length-bucketed batches of at most `max_batch`."""
         out = np.empty(len(matrices), dtype=np.float64)
         lengths = [m.shape[0] for m in matrices]
         for group in buckets(lengths, self.max_batch):
@@ -176,19 +212,32 @@ class Scorer:
             out[group] = scores
         return out
 
-    def score(self, trajectory: Trajectory, context: ContextArg = None, name: str = "") -> Score:
-        """Score one episode; raises `SocnavError` if it cannot be scored."""
-        result = self.score_many([(trajectory, context)], names=[name])[0]
+    def score(self, episode: Episode, context: ContextArg = None, name: str = "") -> Score:
+        """Score one episode (`Trajectory`, JSON bytes or `ParsedEpisode`); raises `SocnavError` if it
+        cannot be scored. context: as for `resolve`; name: copied into the `Score` and the error."""
+        result = self.score_many([(episode, context)], names=[name])[0]
         if result.error:
+            if name and result.error.startswith(name + ": "):
+                raise SocnavError(result.error)
             raise SocnavError(f"{name + ': ' if name else ''}{result.error}")
         return result
 
+    def score_bytes(self, data: bytes, context: ContextArg = None, name: str = "") -> Score:
+        """Score one trajectory file's JSON bytes (e.g. a bus payload) by the fast reader; never raises for
+        bad data: an unreadable, invalid or unscorable episode comes back with `error` set (and `value`
+        None). context: as for `resolve`; name: copied into the `Score` and prefixes reading errors."""
+        return self.score_many([(data, context)], names=[name])[0]
+
     def score_many(
         self,
-        items: Iterable[Trajectory | tuple[Trajectory, ContextArg]],
+        items: Iterable[Episode | tuple[Episode, ContextArg]],
         names: Sequence[str] | None = None,
     ) -> list[Score]:
-        """Score many episodes in length-bucketed batches; a bad episode gets `error` set, others still score."""
+        """Score many episodes in length-bucketed batches; a bad episode gets `error` set, others still score.
+
+        items: episodes (`Trajectory`, JSON bytes or `ParsedEpisode`), each optionally paired with a
+        context (as for `resolve`). names: one label per item, copied into its `Score`.
+        """
         prepared = []
         for k, item in enumerate(items):
             traj, ctx = item if isinstance(item, tuple) else (item, None)

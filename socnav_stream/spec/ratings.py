@@ -11,7 +11,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -103,7 +103,3 @@ def read_rater_file(path: str | os.PathLike[str]) -> RaterFile:
 
 def write_rater_file(rater: RaterFile, path: str | os.PathLike[str]) -> None:
     Path(path).write_text(json.dumps(rater.model_dump(mode="json", exclude_unset=True)), encoding="utf-8")
-
-
-def rater_schema() -> dict[str, Any]:
-    return RaterFile.model_json_schema()

@@ -278,7 +278,18 @@ def read_trajectory(
     """Read a trajectory file (or decoded dict) tolerantly; raise `TrajectoryError` naming every problem."""
     name = "<dict>" if isinstance(source, dict) else os.fspath(source)
     raw = source if isinstance(source, dict) else load_json(source)
-    traj, issues = parse_trajectory(raw, copy_input=isinstance(source, dict))
+    return _checked(raw, name, isinstance(source, dict), on_warning)
+
+
+def trajectory_from_bytes(
+    data: bytes, name: str = "<input>", *, on_warning: Callable[[Issue], None] | None = None
+) -> Trajectory:
+    """`read_trajectory` of a file's bytes (e.g. a bus payload); `name` prefixes every error message."""
+    return _checked(parse_json_bytes(data, name), name, False, on_warning)
+
+
+def _checked(raw: Any, name: str, copy_input: bool, on_warning: Callable[[Issue], None] | None) -> Trajectory:
+    traj, issues = parse_trajectory(raw, copy_input=copy_input)
     if traj is None:
         errors = [i for i in issues if i.severity == "error"]
         shown = "; ".join(i.format() for i in errors[:5])

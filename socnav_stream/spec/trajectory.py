@@ -27,9 +27,6 @@ def _check_id(value: Any) -> Any:
 
 
 Id = Annotated[Any, BeforeValidator(_check_id), WithJsonSchema({"type": "number"})]
-TASK_TYPES = ("go-to", "guide-to", "follow", "interact-with")
-SHAPE_TYPES = ("circle", "rectangle", "polygon")
-DRIVE_TYPES = ("differential", "omnidirectional", "ackerman", "biomimetic")
 
 
 class _Model(BaseModel):

@@ -42,10 +42,13 @@ class FileReport:
         }
 
 
-def validate_file(path: str | os.PathLike[str]) -> FileReport:
+def validate_file(path: str | os.PathLike[str], strict: bool = False, data: Any = None) -> FileReport:
+    """Validate one file; `strict` adds the checks of `--strict` (a missing or empty `grid`, which the
+    format's own JSON Schema requires); `data`: the already decoded document (e.g. an MCAP's trajectory)
+    instead of reading `path`."""
     name = os.fspath(path)
     try:
-        raw = load_json(path)
+        raw = load_json(path) if data is None else data
     except UnreadableFileError as exc:
         reason = str(exc).removeprefix(f"{name}: ")
         return FileReport(name, "unreadable", [Issue("error", "(file)", reason)])
@@ -53,4 +56,8 @@ def validate_file(path: str | os.PathLike[str]) -> FileReport:
         traj, issues = parse_trajectory(raw, copy_input=False)
     except RecursionError:
         return FileReport(name, "unreadable", [Issue("error", "(file)", "nested too deeply")])
-    return FileReport(name, "valid" if traj is not None else "invalid", summarise(issues), traj)
+    found = summarise(issues)
+    if strict and isinstance(raw, dict) and not raw.get("grid"):
+        found.append(Issue("warning", "grid", "missing or empty: the dataset format's JSON Schema requires an "
+                                              "occupancy grid (socnav_stream.scene.grid.with_grid adds one)"))
+    return FileReport(name, "valid" if traj is not None else "invalid", found, traj)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -92,7 +93,7 @@ def _survey(profile: RaterProfile, pool: list[int], metrics: dict[int, dict[str,
 
 def build_dataset(out: str | os.PathLike[str], episodes: int, *, raters: int = 16, answers: int = 100,
                   seed: int = 0, table: ContextTable | None = None, variants: bool = True, label: bool = True,
-                  workers: int = 2, overwrite: bool = False) -> SynthSummary:
+                  workers: int = 2, overwrite: bool = False, progress: bool = False) -> SynthSummary:
     from socnav_stream.ratings.controls import PAPER
 
     out = Path(out)
@@ -112,11 +113,20 @@ def build_dataset(out: str | os.PathLike[str], episodes: int, *, raters: int = 1
     traj_dir.mkdir(parents=True, exist_ok=True)
     ids = _ids(episodes, [c.trajectory for c in PAPER.controls])
     jobs = [(tid, seed * 1_000_003 + tid, contexts) for tid in ids]
+    from socnav_stream._progress import Progress
+
+    bar = Progress("synth-dataset: simulating", total=len(jobs), unit="episodes", enabled=progress)
+    results = []
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
-            results = list(pool.map(_simulate, jobs, chunksize=8))
+            for r in pool.map(_simulate, jobs, chunksize=2):
+                results.append(r)
+                bar.advance()
     else:
-        results = [_simulate(j) for j in jobs]
+        for j in jobs:
+            results.append(_simulate(j))
+            bar.advance()
+    bar.close()
     metrics: dict[int, dict[str, float]] = {}
     groups: dict[str, list[str]] = {}
     controllers: dict[str, int] = {}
@@ -155,6 +165,8 @@ def build_dataset(out: str | os.PathLike[str], episodes: int, *, raters: int = 1
             "raters": [asdict(p) for p in panel], "answers_per_rater": answers, "rater": RATER_VERSION,
             "labels": LABEL, "context_table": table.source}
     if label:
+        if progress:
+            print("socnav: synth-dataset: rater QC, selection, labelling and split", file=sys.stderr, flush=True)
         from socnav_stream.ratings.label import label_dataset
         from socnav_stream.ratings.select import select_ratings_dir
         from socnav_stream.ratings.split import split_dataset

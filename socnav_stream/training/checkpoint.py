@@ -105,8 +105,18 @@ def load_checkpoint(path: str | os.PathLike[str], *, activation: str | None = No
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             raw = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ModelError(f"{p}: cannot load as a torch checkpoint ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # torch's message is several lines of weights_only advice: keep one clause
+        with open(p, "rb") as fh:
+            head = fh.read(64).lstrip()
+        if head[:1] in (b"{", b"["):
+            why = "it is a JSON file (a trajectory or config?), not a torch.save file"
+        elif not head.startswith((b"PK\x03\x04", b"\x80")):
+            why = "the file is neither a zip archive nor a pickle"
+        else:
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            detail = next((ln for ln in lines if "Unpickler error" in ln), lines[0] if lines else type(exc).__name__)
+            why = f"torch.load(weights_only=True) refused it ({detail[:140]})"
+        raise ModelError(f"{p}: cannot load as a PyTorch checkpoint (a torch.save file): {why}") from None
     notes: list[str] = []
     if isinstance(raw, dict) and "model_state_dict" in raw:
         given = {k: raw[k] for k in ("rnn_type", "input_size", "hidden_size", "num_layers", "linear_layers",

@@ -1,7 +1,8 @@
 """Labelled trajectories as feature matrices, with the reference's load-time mirroring (§E.2, §F.7).
 
-Features are computed once per file (numpy, the same code the scorer runs), so training sees exactly
-the inputs inference will see. Files come from a labelled directory or from split lists of paths.
+Features are computed once per file (numpy, the same code the scorer runs, from the same bytes → arrays
+fast reader), so training sees exactly the inputs inference will see. Files come from a labelled
+directory or from split lists of paths.
 """
 
 from __future__ import annotations
@@ -15,10 +16,9 @@ import numpy as np
 from socnav_stream.context.resolve import resolve_context
 from socnav_stream.context.table import ContextTable
 from socnav_stream.errors import SocnavError
-from socnav_stream.features.arrays import episode_arrays
+from socnav_stream.features.fast import load_episode
 from socnav_stream.features.matrix import normalise, raw_matrix
 from socnav_stream.features.steps import compute_steps
-from socnav_stream.spec.reading import read_trajectory
 from socnav_stream.training import transforms
 
 SPLIT_FILES = ("train_set.txt", "val_set.txt", "test_set.txt")
@@ -26,26 +26,39 @@ SPLIT_FILES = ("train_set.txt", "val_set.txt", "test_set.txt")
 
 @dataclass
 class Sample:
+    """One labelled episode: its unnormalised (T, 47) float64 matrix, kept-step times and label.
+
+    path_length: cumulative distance travelled per step, so the pose-noise transform can recompute
+    `path_efficiency_ratio` (§E.3); mirrored: whether this is the load-time mirror copy (§E.2).
+    """
+
     path: str
     raw: np.ndarray  # (T, 47) unnormalised float64
     t: np.ndarray
     label: float
     mirrored: bool = False
+    path_length: np.ndarray | None = None
 
     def matrix(self) -> np.ndarray:
+        """The normalised float32 matrix the GRU is fed."""
         return normalise(self.raw).astype(np.float32)
 
 
 def load_sample(path: Path, table: ContextTable | None, mode: str, frame_threshold: float) -> Sample:
-    traj = read_trajectory(path)
-    if traj.label is None:
+    """Read one labelled trajectory file (fast reader) into a `Sample`.
+
+    table: context table for the file's `context_description`; mode, frame_threshold: feature settings.
+    Raises `SocnavError` for unreadable, unlabelled or unscorable files.
+    """
+    episode = load_episode(path)
+    if episode.label is None:
         raise SocnavError(f"{path}: no 'label' (not a labelled file)")
-    ctx = resolve_context(file_context=traj.context_description, table=table)
-    steps = compute_steps(episode_arrays(traj), mode, frame_threshold)  # type: ignore[arg-type]
+    ctx = resolve_context(file_context=episode.context_description, table=table)
+    steps = compute_steps(episode.arrays, mode, frame_threshold)  # type: ignore[arg-type]
     raw = raw_matrix(steps, ctx.values)
     if not np.all(np.isfinite(normalise(raw))):
         raise SocnavError(f"{path}: features contain NaN")
-    return Sample(str(path), raw, steps.t, float(traj.label))
+    return Sample(str(path), raw, steps.t, float(episode.label), path_length=steps.path_length)
 
 
 def labelled_files(root: Path) -> list[Path]:
@@ -84,7 +97,8 @@ def with_mirrors(samples: list[Sample]) -> list[Sample]:
     out = []
     for s in samples:
         out.append(s)
-        out.append(Sample(s.path, transforms.mirror(s.raw, s.t), s.t, s.label, mirrored=True))
+        out.append(Sample(s.path, transforms.mirror(s.raw, s.t), s.t, s.label, mirrored=True,
+                          path_length=s.path_length))
     return out
 
 

@@ -46,15 +46,6 @@ class TrainResult:
     checkpoint: Path
 
 
-def _progress(epoch: int, done: int, total: int, loss: float, start: float) -> None:
-    width = 30
-    filled = int(width * done / max(total, 1))
-    bar = "#" * filled + "." * (width - filled)
-    sys.stderr.write(f"\repoch {epoch:4d} [{bar}] {done}/{total} batches  loss {loss:.4f}  "
-                     f"{time.perf_counter() - start:5.1f}s")
-    sys.stderr.flush()
-
-
 def _seed_all(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -176,19 +167,23 @@ def train(data: Path, out: Path, cfg: TrainConfig, split_dir: Path | None = None
     writer.writerow(["epoch", "train_loss", "val_loss", "best_val_loss", "seconds"])
     n_batches = max(1, len(train_s) // cfg.batch_size) if len(train_s) >= cfg.batch_size else 1
     epoch = 0
+    from socnav_stream._progress import Progress, format_duration
+
+    bar = Progress("train", total=cfg.max_epochs * n_batches, unit="batches", enabled=not quiet)
+    t_run = time.perf_counter()
     try:
         for epoch in range(1, cfg.max_epochs + 1):
             start = time.perf_counter()
             model.train()
             total, seen = 0.0, 0
-            for b, chunk in enumerate(_batches(train_s, cfg.batch_size, True, True, rng), start=1):
+            for chunk in _batches(train_s, cfg.batch_size, True, True, rng):
                 mats = []
                 for s in chunk:
                     raw = s.raw
                     if cfg.random_orientation:
                         raw = random_orientation(raw, s.t, aug_rng)
                     if cfg.random_noise:
-                        raw = random_noise(raw, s.t, aug_rng, cfg.feature_mode)
+                        raw = random_noise(raw, s.t, aug_rng, cfg.feature_mode, path_length=s.path_length)
                     mats.append(Sample(s.path, raw, s.t, s.label).matrix() if raw is not s.raw else s.matrix())
                 x, lens = pad_batch(mats)
                 y = torch.tensor([s.label for s in chunk], dtype=torch.float32)
@@ -198,8 +193,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, split_dir: Path | None = None
                 opt.step()
                 total += float(loss.detach()) * len(chunk)
                 seen += len(chunk)
-                if not quiet and (sys.stderr.isatty() or b == n_batches):
-                    _progress(epoch, b, n_batches, total / max(seen, 1), start)
+                bar.advance(note=f"epoch {epoch}/{cfg.max_epochs}, loss {total / max(seen, 1):.4f}")
             train_loss = total / len(train_s)
             val_loss, _, _ = _evaluate(model, val_s, cfg.batch_size)
             improved = val_loss < best
@@ -213,10 +207,15 @@ def train(data: Path, out: Path, cfg: TrainConfig, split_dir: Path | None = None
             log.flush()
             history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
             if not quiet:
-                sys.stderr.write(f"  val {val_loss:.4f}{' *' if improved else ''}\n")
+                left = (time.perf_counter() - t_run) / epoch * (cfg.max_epochs - epoch)
+                msg = (f"socnav: train: epoch {epoch}/{cfg.max_epochs}: train {train_loss:.4f}, val {val_loss:.4f}"
+                       f"{' (best)' if improved else ''}, {secs:.1f} s; at most {format_duration(left)} left "
+                       f"(early stop after {cfg.patience - stale} more epoch(s) without improvement)")
+                bar.message(msg)
             if stale >= cfg.patience:
                 break
     finally:
+        bar.close()
         log.close()
     state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
     model.load_state_dict(state["model_state_dict"])
@@ -245,4 +244,12 @@ def _save(path: Path, model: nn.Module, opt: torch.optim.Optimizer, arch: Archit
         "context_features": arch.context_features,
         "socnav_feature_mode": cfg.feature_mode,
         "socnav_training_data": cfg.training_data,
+        # the table the labels' contexts were quantised with: the exported model records it (ModelInfo)
+        "socnav_context_table": _table_record(cfg),
     }, path)
+
+
+def _table_record(cfg: TrainConfig) -> str:
+    from socnav_stream.sn26.metadata import ModelInfo
+
+    return ModelInfo.record_table(load_table(cfg.context_table) if cfg.context_table else demo_table())

@@ -6,21 +6,13 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from socnav_stream.errors import Rejection
 from socnav_stream.spec.issues import from_validation_error
+
+__all__ = ["MAX_MESSAGE_BYTES", "Rejection", "decode", "encode", "to_dict"]
 
 M = TypeVar("M", bound=BaseModel)
 MAX_MESSAGE_BYTES = 1 << 20  # samples are small; anything bigger is refused before parsing
-
-
-class Rejection(Exception):
-    """Why a payload was refused: the field (location) and the reason; `kind` as in ErrorRecord."""
-
-    def __init__(self, field: str, reason: str, kind: str = "invalid") -> None:
-        super().__init__(field, reason, kind)
-        self.field, self.reason, self.kind = field, reason, kind
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.reason}" if self.field else self.reason
 
 
 def encode(msg: BaseModel) -> bytes:

@@ -9,8 +9,11 @@
     socnav/@svc/<role>/<id>/status                                    periodic service status
     socnav/alive/<role>/...                                           liveliness tokens
 
-Fleet, robot and episode ids reach file names and key segments, so they are restricted to
-[A-Za-z0-9][A-Za-z0-9_.-]{0,63} with no "..": nothing that can escape a directory or a key chunk.
+Fleet, robot, episode and model ids reach file names and key segments, so `check_id` requires the whole
+value to match [A-Za-z0-9][A-Za-z0-9_.-]{0,63} (a trailing newline is refused too) with no "..", no archive
+file suffix anywhere in it (`.mcap`, `.active`, `.recovering`, `.json`, `.score.`, `.lock`, `.tmp`, compared
+case-insensitively, and no trailing `.score`), and not one of the reserved names: nothing that can escape
+a directory or a key chunk, or be mistaken for another archive file.
 """
 
 from __future__ import annotations
@@ -18,25 +21,34 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from socnav_stream.errors import InvalidId
+
 ROOT = "socnav"
 STREAMS = ("robot", "humans", "objects", "task", "env", "episode")
 ROLES = ("robot", "aggregator", "worker", "exporter")
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-RESERVED = frozenset({"alive", "@svc", "episodes", "errors"})
-
-
-class InvalidId(ValueError):
-    pass
+_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+RESERVED = frozenset({"alive", "@svc", "episodes", "errors", "scores", "rejected"})
+ARCHIVE_SUFFIXES = (".mcap", ".active", ".recovering", ".json", ".score.", ".lock", ".tmp")
+"""File-name parts of the archive (see `socnav_stream.archive`); no id may contain one."""
 
 
 def check_id(value: str, what: str = "id") -> str:
-    """Return `value` if it is a safe id, else raise InvalidId saying why."""
-    if not isinstance(value, str) or not _ID.match(value):
-        raise InvalidId(f"{what} {value!r} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}}")
+    """Return `value` if it is a safe id, else raise InvalidId saying what is wrong and why.
+
+    value: the candidate id; what: what it is ("robot", "episode", ...), for the message."""
+    if not isinstance(value, str) or _ID.fullmatch(value) is None:
+        raise InvalidId(f"{what} {value!r} must match [A-Za-z0-9][A-Za-z0-9_.-]{{0,63}} (it becomes a key "
+                        "segment and a file name)")
     if ".." in value:
         raise InvalidId(f"{what} {value!r} must not contain '..'")
-    if value in RESERVED:
-        raise InvalidId(f"{what} {value!r} is reserved")
+    low = value.lower()
+    for part in ARCHIVE_SUFFIXES:
+        if part in low:
+            raise InvalidId(f"{what} {value!r} must not contain {part!r} (an archive file suffix)")
+    if low.endswith(".score"):
+        raise InvalidId(f"{what} {value!r} must not end in '.score' (an archive file suffix)")
+    if low in RESERVED:
+        raise InvalidId(f"{what} {value!r} is a reserved name")
     return value
 
 
@@ -87,10 +99,6 @@ ALL_CLOSED = f"{ROOT}/*/*/episodes/*/closed"
 ALL_SCORES = f"{ROOT}/*/*/episodes/*/score"
 ALL_ERRORS = f"{ROOT}/*/*/errors"
 ALL_STATUS = f"{ROOT}/@svc/*/*/status"
-
-
-def fleet_pattern(fleet: str = "*") -> str:
-    return f"{ROOT}/{fleet}/**"
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 VERSION = 1
 Num = Annotated[float, Field(allow_inf_nan=False, strict=True)]
@@ -22,9 +22,16 @@ MAX_OBJECTS = 500
 MAX_WALLS = 5000
 
 
+def _strict_version(value: Any) -> Any:
+    """The version is the JSON integer 1: `1.0` and `true` are refused (Literal[1] alone accepts both)."""
+    if type(value) is not int:
+        raise ValueError(f"version must be the integer {VERSION}, not {type(value).__name__} {value!r}")
+    return value
+
+
 class _Wire(BaseModel):
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False, strict=True)
-    v: Literal[1] = VERSION
+    v: Annotated[Literal[1], BeforeValidator(_strict_version)] = VERSION
 
 
 Seq = Annotated[int, Field(strict=True, ge=0, le=2**62)]
@@ -88,6 +95,7 @@ class Task(_Wire):
     the same task_id with a new goal pose is a moving goal within the episode."""
 
     t: Time
+    seq: Seq | None = None  # per-stream counter: a gap in control streams flags the episode
     task_id: Name | None = None
     type: Literal["go-to", "guide-to", "follow", "interact-with"] = "go-to"
     x: Num
@@ -105,6 +113,7 @@ class Environment(_Wire):
     """Static surroundings; latched (republished to late joiners by the producer's queryable)."""
 
     t: Time
+    seq: Seq | None = None  # per-stream counter: a gap in control streams flags the episode
     walls: Annotated[list[tuple[Num, Num, Num, Num]], Field(max_length=MAX_WALLS)] = Field(default_factory=list)
     grid: dict[str, Any] | None = None
     area_semantics: Name | None = None
@@ -112,6 +121,7 @@ class Environment(_Wire):
 
 class EpisodeControl(_Wire):
     t: Time
+    seq: Seq | None = None  # per-stream counter: a gap in control streams flags the episode
     action: Literal["start", "end", "abort"]
     reason: Name | None = None
     episode: Annotated[str, Field(max_length=64)] | None = None  # a producer-chosen episode id (validated)
@@ -176,7 +186,7 @@ class ErrorRecord(_Wire):
     robot: str | None = None
     key: str
     kind: Literal["invalid", "oversize", "rate-limit", "queue-full", "late", "bad-key", "scoring", "internal",
-                  "lost"]
+                  "lost", "clock", "budget", "episode-rejected", "suppressed", "queue-dropped"]
     field: str = ""
     reason: str
     sample_t: float | None = None

@@ -1,6 +1,6 @@
-"""A plain numpy SN26-GRU (SN26_SPEC §C.2), for checking exported models without torch.
+"""A plain numpy SN26-GRU (SN26_SPEC §C.2): the reference the exported models are checked against, without torch.
 
-Slow (a Python loop over steps) and only used in tests and diagnostics; the scorer runs onnxruntime.
+Slow (a Python loop over steps) and used only by the tests; the scorer runs onnxruntime.
 """
 
 from __future__ import annotations

@@ -1,0 +1,226 @@
+"""Recovery on start: resume the episodes a previous run left open, find closed episodes still unscored.
+
+Resuming (issue 9): every `.active` journal is read back and its builder state rebuilt from the file —
+frames, latched task and environment, per-stream last sequence numbers, the producer's episode id (it is
+the archive id) and whether it was started — then copied into a fresh journal of the same episode
+(`.active` → `.active.recovering` while copying; a crash then leaves the original, which the next start
+uses again). The robot's next samples continue the same episode, which later closes with its real
+outcome; samples lost while the aggregator was down show up as sequence gaps. A journal whose last
+control message is an `end`/`abort` (a crash between the end and the close) is closed at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable, Collection, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
+from socnav_stream.aggregator.episodes import cost
+from socnav_stream.archive import (
+    REJECTED,
+    ArchiveError,
+    EpisodeRef,
+    EpisodeWriter,
+    Layout,
+    ScoreStore,
+    decoded_samples,
+    read_episode,
+)
+from socnav_stream.wire.codec import Rejection, decode
+from socnav_stream.wire.messages import STREAM_MODELS, ArchivePaths, EpisodeClosed, Task
+
+log = logging.getLogger("socnav.aggregator")
+_BASE_META = ("fleet", "robot", "episode", "day", "opened_at")
+
+
+@dataclass
+class Rebuilt:
+    """An open episode rebuilt from its journal, writing again (to the same `.active` path)."""
+
+    ref: EpisodeRef
+    builder: EpisodeBuilder
+    writer: EpisodeWriter
+    env: tuple[Any, bytes, int] | None = None
+    task: tuple[Task, bytes, int] | None = None
+    last_seq: dict[str, int] = field(default_factory=dict)
+    last_t: dict[str, float] = field(default_factory=dict)
+    started: bool = False
+    ended: str | None = None  # close reason, if the journal ends with an end/abort
+    clock: tuple[float, float] | None = None
+    memory: int = 0
+    samples: int = 0
+    truncated: bool = False
+
+
+def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str, str], None] | None = None,
+               fleets: Collection[str] | None = None) -> Iterator[Rebuilt]:
+    """Rebuild every leftover journal of `layout` (of `fleets` only, unless None); one bad file is reported
+    (`report(path, reason)`) and left in place, never stopping the others."""
+    for leftover in list(layout.iter_recovering()):
+        ref = layout.parse(leftover)
+        # a crash during an earlier resume: the original is the source of truth
+        if ref is not None and (fleets is None or ref.fleet in fleets):
+            os.replace(leftover, layout.active_path(ref))
+    for active in list(layout.iter_active()):
+        ref = layout.parse(active)
+        if ref is None or (fleets is not None and ref.fleet not in fleets):
+            continue
+        try:
+            rebuilt = resume_one(layout, active, rules, source)
+        except Exception as exc:  # a corrupt journal, a full disk: report it, go on with the next
+            log.error("cannot resume %s: %s; left in place", active, exc)
+            if report is not None:
+                report(str(active), f"cannot resume {active.name}: {exc}")
+            continue
+        if rebuilt is not None:
+            yield rebuilt
+
+
+def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebuilt | None:
+    """Rebuild the open episode of journal `active` and reopen it for writing (None if not ours)."""
+    ref = layout.parse(active)
+    if ref is None:
+        return None
+    read = read_episode(active)
+    info = read.episode
+    if not info:  # not a journal this archive wrote (or its header is gone): leave it for a human
+        raise ArchiveError(f"no socnav.episode metadata ({read.error or 'not an episode journal'})")
+    try:
+        opened_at = float(info.get("opened_at") or 0.0) or time.time()
+    except ValueError:
+        opened_at = time.time()
+    meta = {k: v for k, v in info.items() if k not in _BASE_META}
+    meta["resumed"] = str(int(meta.get("resumed", "0") or 0) + 1)
+    meta["resumed_by"] = source
+    recovering = layout.recovering_path(ref)
+    os.replace(active, recovering)
+    writer = EpisodeWriter(layout, ref, meta=meta, flush_interval=rules.flush_interval, opened_at=opened_at,
+                           rejected_budget=rules.max_rejected_bytes)
+    out = Rebuilt(ref, EpisodeBuilder(ref.fleet, ref.robot, ref.episode, rules), writer, truncated=read.truncated)
+    b = out.builder
+    for s in read.samples:
+        if s.stream == REJECTED:
+            i = s.info or {}
+            writer.add_rejected(str(i.get("key", "")), s.payload, str(i.get("reason", "")), str(i.get("field", "")),
+                                str(i.get("kind", "")), s.receive_ns)
+            b.rejected += 1
+            continue
+        model = STREAM_MODELS.get(s.stream)
+        if model is None:
+            continue
+        try:
+            msg: Any = decode(model, s.payload, 1 << 30)
+        except Rejection:
+            continue
+        writer.add(s.stream, s.payload, s.receive_ns, s.publish_ns)
+        out.samples += 1
+        seq = getattr(msg, "seq", None)
+        if seq is not None:
+            out.last_seq[s.stream] = max(seq, out.last_seq.get(s.stream, seq))
+            out.last_t[s.stream] = max(msg.t, out.last_t.get(s.stream, msg.t))
+        if s.stream == "episode":
+            if msg.action == "start":
+                out.started, out.ended = True, None
+            else:
+                out.ended = (msg.reason or "end") if msg.action == "end" else "aborted"
+            continue
+        if b.add(s.stream, msg):
+            out.memory += cost(s.stream, msg, s.payload)
+        if s.stream == "env":
+            out.env = (msg, s.payload, s.receive_ns)
+        elif s.stream == "task":
+            out.task = (msg, s.payload, s.receive_ns)
+        elif s.stream == "robot":
+            out.clock = (msg.t, s.receive_ns / 1e9)
+    writer.flush()
+    os.unlink(recovering)
+    log.info("resumed %s (%d samples, %d frames so far%s)", ref.name, out.samples, len(b.robot_samples),
+             ", truncated tail" if read.truncated else "")
+    return out
+
+
+@dataclass
+class RecentEnd:
+    """What the episodes a robot closed recently tell a restarted aggregator: the producer time of their
+    last frame and, per stream, the last sequence number and sample time archived."""
+
+    t_end: float = float("-inf")
+    last_seq: dict[str, int] = field(default_factory=dict)
+    last_t: dict[str, float] = field(default_factory=dict)
+
+
+def recent_ends(layout: Layout, max_age: float, now: float | None = None) -> dict[tuple[str, str], RecentEnd]:
+    """(fleet, robot) → `RecentEnd` of its episodes closed within `max_age` s (file time): what a restarted
+    aggregator must not archive again when the producers' caches replay their history."""
+    now = time.time() if now is None else now
+    out: dict[tuple[str, str], RecentEnd] = {}
+    for ref in layout.iter_closed():
+        path = layout.mcap_path(ref)
+        try:
+            if now - path.stat().st_mtime > max_age:
+                continue
+            read = read_episode(path)
+        except (OSError, ArchiveError):
+            continue
+        end = out.setdefault((ref.fleet, ref.robot), RecentEnd())
+        frames = (read.trajectory or {}).get("sequence") or []
+        if frames:
+            end.t_end = max(end.t_end, float(frames[-1]["timestamp"]))
+        for s, msg in decoded_samples(read):
+            seq = getattr(msg, "seq", None)
+            if seq is not None and seq >= end.last_seq.get(s.stream, -1):
+                end.last_seq[s.stream] = seq
+                end.last_t[s.stream] = max(getattr(msg, "t", 0.0), end.last_t.get(s.stream, float("-inf")))
+    return out
+
+
+def unscored(layout: Layout, scores: ScoreStore) -> Iterator[EpisodeRef]:
+    """Closed episodes without any score record (to be announced again)."""
+    for ref in layout.iter_closed():
+        if not scores.get(ref):
+            yield ref
+
+
+def announcement(layout: Layout, ref: EpisodeRef, source: str) -> EpisodeClosed | None:
+    """The `closed` announcement of an archived episode, rebuilt from its MCAP (without the inline
+    trajectory: workers query it or read the archive). None if the file is unreadable."""
+    try:
+        read = read_episode(layout.mcap_path(ref))
+    except Exception as exc:
+        log.warning("cannot re-announce %s: %s", ref.name, exc)
+        return None
+    close = read.meta.get("socnav.close", {})
+    seq = (read.trajectory or {}).get("sequence") or []
+    counts: dict[str, int] = {}
+    for s in read.samples:
+        if s.stream != REJECTED:
+            counts[s.stream] = counts.get(s.stream, 0) + 1
+    task: dict[str, Any] | None = None
+    try:
+        task = Task.model_validate_json(close["task"]).model_dump(exclude_none=True) if close.get("task") else None
+    except ValueError:
+        task = None
+
+    def num(name: str) -> int:
+        try:
+            return int(close.get(name, "0") or 0)
+        except ValueError:
+            return 0
+
+    try:
+        closed_at = float(close.get("closed_at", "0") or 0)
+    except ValueError:
+        closed_at = 0.0
+    return EpisodeClosed(
+        fleet=ref.fleet, robot=ref.robot, episode=ref.episode, reason=close.get("reason", ""),
+        t_start=float(seq[0]["timestamp"]) if seq else 0.0, t_end=float(seq[-1]["timestamp"]) if seq else 0.0,
+        frames=len(seq), samples=counts, late_samples=num("late_samples"), rejected_samples=num("rejected_samples"),
+        lost_samples=num("lost_samples"), task=task, context=(task or {}).get("context"),
+        context_values=(task or {}).get("context_values"),
+        archive=ArchivePaths(mcap=str(layout.mcap_path(ref)), trajectory=str(layout.trajectory_path(ref))),
+        aggregator=source, closed_at=closed_at)

@@ -1,0 +1,317 @@
+"""Zenoh's own reliability machinery (`zenoh.ext` advanced pub/sub) for lossless producer streams.
+
+* **Publishers** (`declare_publisher`, used by the producer SDK for every stream, samples and control):
+  a bounded cache of the last samples (retransmission and history for late joiners), sample-miss
+  detection (per-publisher sequence numbers plus a heartbeat carrying the last one, so a lost *tail* is
+  noticed too) and publisher detection (a liveliness token under ``<key>/@adv/pub/<zid>/<eid>/...``).
+* **Subscribers** (`declare_subscriber`, used through `BusService.subscribe_advanced`): recovery by
+  heartbeat (or periodic queries), history for late joiners (detect late publishers and query their
+  caches), delivery in sequence order per publisher, and a miss listener that names the publisher's
+  key and how many samples could not be recovered.
+
+Timestamping (ECOSYSTEM_NOTES §1b): a cache *without* miss detection needs the session's `timestamping`
+enabled; with miss detection (always here) samples are sequenced and no timestamping is required. With
+timestamping on the publisher's session, the subscriber's history is also limited by age (`max_age`).
+Callbacks given to `declare_subscriber` run on Zenoh threads: they must only enqueue.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from socnav_stream.errors import BusError
+
+ADV_MARK = "/@adv/"
+"""The chunk zenoh.ext puts between a publisher's key and its liveliness token / cache queryable suffix."""
+
+
+@dataclass(frozen=True)
+class CachePolicy:
+    """How much each advanced publisher keeps for retransmission, and how it announces its last sample.
+
+    seconds: history kept per stream (default 30 s; a router outage or aggregator restart shorter than
+        this loses nothing).
+    rate: the highest sample rate (Hz) expected on one high-rate stream; the cache holds
+        ``ceil(seconds * rate)`` samples, because Zenoh bounds caches by count, not age.
+    control_samples: samples kept per control stream (task, env, episode: sporadic, so a count suffices).
+    heartbeat: seconds between heartbeats carrying the last sequence number (how fast a lost tail is
+        noticed and fetched); 0 disables miss detection (and with it retransmission).
+    sporadic: send a heartbeat only when something was published since the last one (cheaper for idle
+        streams; a lost tail is then recovered when the subscriber re-detects the publisher).
+    """
+
+    seconds: float = 30.0
+    rate: float = 50.0
+    control_samples: int = 256
+    heartbeat: float = 1.0
+    sporadic: bool = False
+
+    def samples(self, bulk: bool) -> int:
+        """Cache depth (samples) of one stream: high-rate (`bulk`) or control."""
+        if bulk:
+            return max(1, math.ceil(self.seconds * self.rate))
+        return max(1, self.control_samples)
+
+
+def is_zenoh_session(session: Any) -> bool:
+    """Whether `session` is a real `zenoh.Session` (advanced declarations need one)."""
+    import zenoh
+
+    return isinstance(session, zenoh.Session)
+
+
+def declare_publisher(session: Any, key: str, *, cache_samples: int, heartbeat: float = 1.0,
+                      sporadic: bool = False, block: bool = True) -> Any:
+    """An advanced publisher on `key` with a cache, miss detection and publisher detection.
+
+    session: an open `zenoh.Session`.
+    key: the key it publishes on.
+    cache_samples: samples kept for retransmission / late-joiner history (>= 1).
+    heartbeat: seconds between heartbeats (0: no miss detection; then the session must timestamp).
+    sporadic: heartbeat only after new publications.
+    block: congestion control BLOCK (a congested link slows the sender instead of dropping), else DROP.
+    Raises BusError when Zenoh refuses the declaration (e.g. timestamping needed but off).
+    """
+    import zenoh
+    from zenoh.ext import CacheConfig, MissDetectionConfig, RepliesConfig, declare_advanced_publisher
+
+    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+    miss = None
+    if heartbeat > 0:
+        miss = (MissDetectionConfig(heartbeat=None, sporadic_heartbeat=heartbeat) if sporadic
+                else MissDetectionConfig(heartbeat=heartbeat, sporadic_heartbeat=None))
+    try:
+        return declare_advanced_publisher(
+            session, key, congestion_control=cc, reliability=zenoh.Reliability.RELIABLE,
+            cache=CacheConfig(max_samples=max(1, cache_samples),
+                              replies_config=RepliesConfig(congestion_control=zenoh.CongestionControl.BLOCK)),
+            sample_miss_detection=miss, publisher_detection=True)
+    except Exception as exc:  # zenoh raises ZError with its reason
+        raise BusError(f"cannot declare an advanced publisher on {key}: {exc}") from None
+
+
+class PublisherKeys:
+    """Maps advanced publishers' ids to their keys, from their liveliness tokens (publisher detection).
+
+    A `Miss` names only the publisher's (zid, eid); this turns it back into the stream key it publishes on.
+    `on_token` runs on a Zenoh thread: it only updates a dict under a lock.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._keys: dict[tuple[str, str], str] = {}
+
+    def on_token(self, sample: Any) -> None:
+        """Liveliness callback: remember ``<key>/@adv/pub/<zid>/<eid>/...`` as (zid, eid) → key."""
+        token = str(sample.key_expr)
+        base, sep, rest = token.partition(ADV_MARK)
+        parts = rest.split("/")
+        if not sep or len(parts) < 3 or parts[0] != "pub":
+            return
+        with self._lock:
+            self._keys[(parts[1], parts[2])] = base
+            if len(self._keys) > 200_000:  # publishers come and go; keep the map bounded
+                self._keys.pop(next(iter(self._keys)))
+
+    def key_of(self, zid: str, eid: str) -> str | None:
+        """The key the publisher (zid, eid) publishes on, if its token was seen."""
+        with self._lock:
+            return self._keys.get((zid, eid))
+
+
+class AdvancedSubscription:
+    """An advanced subscriber with its miss listener and publisher watch; `undeclare()` releases all."""
+
+    def __init__(self, subscriber: Any, listeners: list[Any]) -> None:
+        self.subscriber = subscriber
+        self._listeners = listeners
+
+    def undeclare(self) -> None:
+        """Undeclare the listeners first, then the subscriber (ECOSYSTEM_NOTES §1g: shutdown hangs)."""
+        for d in [*self._listeners, self.subscriber]:
+            try:
+                d.undeclare()
+            except Exception:  # already gone with a closed session
+                pass
+        self._listeners = []
+
+
+def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], None], *,
+                       on_miss: Callable[[str, int], None] | None = None, history: bool = True,
+                       history_age: float | None = 30.0, periodic_queries: float | None = None) -> AdvancedSubscription:
+    """An advanced subscriber on `key_expr` that recovers missed samples from the publishers' caches.
+
+    session: an open `zenoh.Session`.
+    key_expr: what to subscribe to (e.g. ``socnav/fleetA/**``).
+    on_sample: called (on a Zenoh thread: enqueue only) with every sample, in sequence order per publisher.
+    on_miss: called (on a Zenoh thread: enqueue only) with (publisher key, count) for samples that could
+        not be recovered; the key is ``@<zid>/<eid>`` if the publisher's token was never seen.
+    history: detect late publishers and fetch their cached history (an aggregator that starts late or
+        restarts gets what the caches still hold).
+    history_age: fetch at most this many seconds of history (applies when the publisher's session
+        timestamps its samples; else the cache depth bounds it).
+    periodic_queries: recover by querying every this many seconds instead of by heartbeat (for
+        publishers without heartbeat).
+    Raises BusError when Zenoh refuses the declaration.
+    """
+    from zenoh.ext import HistoryConfig, RecoveryConfig, declare_advanced_subscriber
+
+    recovery = (RecoveryConfig(periodic_queries=periodic_queries, heartbeat=None) if periodic_queries
+                else RecoveryConfig(periodic_queries=None, heartbeat=True))
+    hist = HistoryConfig(detect_late_publishers=True, max_age=history_age) if history else None
+    try:
+        sub = declare_advanced_subscriber(session, key_expr, on_sample, history=hist, recovery=recovery,
+                                          subscriber_detection=True)
+    except Exception as exc:
+        raise BusError(f"cannot declare an advanced subscriber on {key_expr}: {exc}") from None
+    listeners: list[Any] = []
+    if on_miss is not None:
+        names = PublisherKeys()
+        report = on_miss
+
+        def miss(m: Any) -> None:
+            zid, eid = str(m.source.zid), str(m.source.eid)
+            report(names.key_of(zid, eid) or f"@{zid}/{eid}", int(m.nb))
+
+        try:
+            listeners.append(sub.detect_publishers(names.on_token, history=True))
+            listeners.append(sub.sample_miss_listener(miss))
+        except Exception as exc:
+            AdvancedSubscription(sub, listeners).undeclare()
+            raise BusError(f"cannot watch misses on {key_expr}: {exc}") from None
+    return AdvancedSubscription(sub, listeners)
+
+
+# ----------------------------------------------------------------------------- causal order across streams
+
+def order_attachment(instance: bytes, counter: int) -> bytes:
+    """The attachment a producer puts on every message: its instance id (8 bytes) and robot-wide counter.
+
+    instance: 8 random bytes chosen when the producer starts (a restarted robot is a new instance).
+    counter: position of the message among *all* the producer's streams (0, 1, 2, ...).
+    """
+    return instance + counter.to_bytes(8, "little")
+
+
+def read_order(sample: Any) -> tuple[bytes, int] | None:
+    """(instance, counter) from a sample's order attachment, or None (not from a `Producer`)."""
+    att = sample.attachment
+    if att is None:
+        return None
+    raw = att.to_bytes()
+    if len(raw) != 16:
+        return None
+    return raw[:8], int.from_bytes(raw[8:], "little")
+
+
+@dataclass
+class _Source:
+    instance: bytes
+    next: int | None = None  # next counter to release (None: still settling)
+    buf: dict[int, Any] | None = None
+    since: float = 0.0  # when the current wait began (settle start, or the head gap)
+
+
+class CausalOrder:
+    """Puts one producer's messages back in the order it sent them, across its streams (issue 9).
+
+    Each stream is its own publisher: after a router outage or an aggregator restart, Zenoh recovers each
+    one from its cache independently, so an `end` may arrive before the episode's last robot samples, or
+    the next episode's samples before it. Items carry the producer's robot-wide counter (`order_attachment`,
+    `extra=(instance, counter)`); `arrange` releases each producer's items in counter order, holding items
+    behind a gap until it is filled (recovery), a miss is reported for the producer (`give_up`) or `hold`
+    seconds pass. A producer seen for the first time (or restarted) is buffered `settle` seconds, so the
+    history a late-joining subscriber fetches is sorted too. Items without a counter pass straight through.
+    An older counter (a duplicate from a history replay) passes through; the sequence check drops it.
+
+    hold: longest wait for a gap (s). settle: buffering of a new producer (s). source_of: the producer key
+    of an item (default: its key without the last chunk, i.e. ``socnav/<fleet>/<robot>``).
+    """
+
+    def __init__(self, hold: float = 3.0, settle: float = 2.0, max_sources: int = 100_000,
+                 source_of: Callable[[str], str] | None = None) -> None:
+        self.hold = hold
+        self.settle = settle
+        self.max_sources = max_sources
+        self.source_of = source_of or (lambda key: key.rsplit("/", 1)[0])
+        self._sources: dict[str, _Source] = {}
+        self.held = 0
+        self.gaps_given_up = 0
+
+    def arrange(self, items: list[Any], now: float) -> list[Any]:
+        """`items` (with `.key`, `.extra`) plus whatever became due, in release order."""
+        out: list[Any] = []
+        touched: set[str] = set()
+        for item in items:
+            order = item.extra
+            if not (isinstance(order, tuple) and len(order) == 2 and isinstance(order[1], int)):
+                out.append(item)
+                continue
+            instance, counter = order
+            src = self.source_of(item.key)
+            st = self._sources.get(src)
+            if st is None or st.instance != instance:  # new or restarted producer: settle first
+                st = self._sources[src] = _Source(instance, None, {}, now)
+                if len(self._sources) > self.max_sources:
+                    self._flush(next(iter(self._sources)), out)
+            assert st.buf is not None
+            if st.next is not None and counter < st.next:
+                out.append(item)  # older than what was released: a duplicate (or a very late straggler)
+                continue
+            if counter not in st.buf:
+                if not st.buf and st.next is not None:
+                    st.since = now  # a wait (for a gap, if any) starts now
+                st.buf[counter] = item
+                self.held += 1
+            touched.add(src)
+        for src in touched:
+            self._release(src, now, out)
+        if self.held:
+            for src, st in list(self._sources.items()):
+                if st.buf and src not in touched:
+                    self._release(src, now, out)
+        return out
+
+    def give_up(self, key: str, now: float) -> list[Any]:
+        """A miss was reported for the producer of `key`: release what waits behind its gaps now."""
+        out: list[Any] = []
+        st = self._sources.get(self.source_of(key))
+        if st is not None and st.buf:
+            st.since = now - self.hold
+            self._release(self.source_of(key), now, out)
+        return out
+
+    def _release(self, src: str, now: float, out: list[Any]) -> None:
+        st = self._sources[src]
+        buf = st.buf
+        assert buf is not None
+        if st.next is None:
+            if now - st.since < self.settle:
+                return
+            st.next = min(buf) if buf else 0
+        while buf:
+            if st.next in buf:
+                out.append(buf.pop(st.next))
+                self.held -= 1
+                st.next += 1
+                st.since = now
+                continue
+            if now - st.since < self.hold:
+                return
+            self.gaps_given_up += 1
+            st.next = min(buf)  # the gap is given up: what fills it later passes through as an old counter
+        st.since = now
+
+    def _flush(self, src: str, out: list[Any]) -> None:
+        st = self._sources.pop(src)
+        for counter in sorted(st.buf or {}):
+            out.append((st.buf or {})[counter])
+            self.held -= 1
+
+    def waiting(self) -> int:
+        """Items held now."""
+        return self.held

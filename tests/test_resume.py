@@ -1,0 +1,193 @@
+"""Issue 9: open episodes survive a restart (resumed from their `.active` journal), with the real core."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from socnav_stream.aggregator.assembly import Rules
+from socnav_stream.aggregator.core import Aggregator
+from socnav_stream.archive import Layout, read_episode
+from socnav_stream.testing import Clock, CollectingSink
+from socnav_stream.wire import keys
+from socnav_stream.wire.messages import EpisodeClosed, ErrorRecord
+
+F, R = "fleetA", "r1"
+NOW = 1.7e9
+
+
+def make(root, **rules):
+    sink, clock = CollectingSink(), Clock(start=0.0, wall=NOW)
+    agg = Aggregator(root, sink, rules=Rules(**{"flush_interval": 0.0, "idle_timeout": 30.0, **rules}), clock=clock)
+    return agg, sink, clock
+
+
+def put(agg, stream, body, robot=R):
+    agg.handle_sample(keys.stream(F, robot, stream), json.dumps(body).encode())
+
+
+def rs(t, seq):
+    return {"t": t, "x": t - NOW, "y": 0.0, "angle": 0.0, "seq": seq}
+
+
+def closed(sink):
+    return sink.decoded(EpisodeClosed, keys.ALL_CLOSED)
+
+
+def open_run(root, n=5, eid="run-1", robot=R):
+    agg, sink, clock = make(root)
+    put(agg, "env", {"t": NOW, "walls": [[0, 1, 2, 1]], "seq": 0}, robot=robot)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "context": "museum", "seq": 0}, robot=robot)
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": eid, "seq": 0}, robot=robot)
+    put(agg, "humans", {"t": NOW, "people": [{"id": 1, "x": 1.0, "y": 1.0, "angle": 0.0}], "seq": 0}, robot=robot)
+    for k in range(n):
+        put(agg, "robot", rs(NOW + 0.1 * k, k), robot=robot)
+    return agg, sink, clock
+
+
+def test_the_next_samples_continue_the_same_episode_with_its_state(tmp_path):
+    agg, sink, _ = open_run(tmp_path)
+    agg.suspend()
+    b, sink2, _ = make(tmp_path)
+    (name,) = b.start()
+    assert name.endswith("/run-1") and b.counters["episodes_resumed"] == 1
+    state = b.robots[(F, R)]
+    assert state.episode.builder.episode == "run-1" and state.episode.started
+    assert state.task[0].task_id == "t1" and state.env[0].walls == [(0, 1, 2, 1)]
+    assert {s: q.last for s, q in state.seq.items()} == {"env": 0, "task": 0, "episode": 0, "humans": 0, "robot": 4}
+    for k in range(5, 8):
+        put(b, "robot", rs(NOW + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink2)
+    assert not closed(sink)
+    assert (ep.episode, ep.reason, ep.frames, ep.lost_samples) == ("run-1", "arrived", 8, 0)
+    assert ep.trajectory["walls"] == [[0, 1, 2, 1]] and ep.trajectory["context_description"] == "museum"
+    assert ep.trajectory["sequence"][0]["people"][0]["id"] == 1  # the humans held from before the restart
+    meta = read_episode(ep.archive.mcap).meta["socnav.episode"]
+    assert meta["resumed"] == "1" and meta["episode"] == "run-1"
+
+
+def test_a_repeated_start_of_the_resumed_episode_continues_it(tmp_path):
+    agg, _, _ = open_run(tmp_path)
+    agg.suspend()
+    b, sink, _ = make(tmp_path)
+    b.start()
+    put(b, "episode", {"t": NOW + 0.5, "action": "start", "episode": "run-1", "seq": 1})  # the producer reconnects
+    for k in range(5, 7):
+        put(b, "robot", rs(NOW + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "seq": 2})
+    (ep,) = closed(sink)
+    assert ep.episode == "run-1" and ep.frames == 7
+
+
+def test_a_resumed_episode_whose_robot_never_returns_closes_idle_from_the_restart(tmp_path):
+    agg, _, _ = open_run(tmp_path)
+    agg.suspend()
+    b, sink, clock = make(tmp_path, idle_timeout=30.0)
+    b.start()
+    clock.advance(20)
+    b.tick()
+    assert not closed(sink)
+    clock.advance(20)
+    b.tick()
+    (ep,) = closed(sink)
+    assert ep.reason == "idle-timeout" and ep.frames == 5
+
+
+def test_a_journal_that_already_ended_is_closed_at_once(tmp_path):
+    agg, _, _ = open_run(tmp_path)
+    ep = agg.robots[(F, R)].episode
+    end = json.dumps({"t": NOW + 1, "action": "end", "reason": "goal", "seq": 1}).encode()
+    ep.writer.add("episode", end, int(NOW * 1e9), int((NOW + 1) * 1e9))  # written, then killed before the close
+    agg.suspend()
+    b, sink, _ = make(tmp_path)
+    b.start()
+    (closed_ep,) = closed(sink)
+    assert closed_ep.reason == "goal" and closed_ep.frames == 5 and not b.open_episodes()
+
+
+def test_a_crash_during_a_resume_restarts_it_from_the_original(tmp_path):
+    agg, _, _ = open_run(tmp_path)
+    agg.suspend()
+    layout = Layout(tmp_path)
+    (active,) = list(layout.iter_active())
+    ref = layout.parse(active)
+    shutil.copy(active, layout.recovering_path(ref))  # the original, moved aside by the crashed resume
+    active.write_bytes(active.read_bytes()[:200])  # ... and the partial copy it was writing
+    b, sink, _ = make(tmp_path)
+    b.start()
+    put(b, "episode", {"t": NOW + 1, "action": "end", "seq": 1})
+    (ep,) = closed(sink)
+    assert ep.frames == 5 and not list(tmp_path.rglob("*.recovering"))
+
+
+def test_a_cut_journal_resumes_its_readable_prefix_and_a_foreign_file_is_left_alone(tmp_path):
+    agg, _, _ = open_run(tmp_path, n=20)
+    agg.suspend()
+    layout = Layout(tmp_path)
+    (active,) = list(layout.iter_active())
+    data = active.read_bytes()
+    active.write_bytes(data[:-30])  # a kill -9 in the middle of a record
+    junk = active.with_name("junk.mcap.active")
+    junk.write_bytes(b"\x00not an mcap at all")
+    b, sink, _ = make(tmp_path)
+    assert len(b.start()) == 1
+    assert junk.exists()
+    (err,) = sink.decoded(ErrorRecord, keys.SERVICE_ERRORS)
+    assert "junk.mcap.active" in err.reason
+    put(b, "episode", {"t": NOW + 3, "action": "end", "seq": 1})
+    (ep,) = closed(sink)
+    assert 18 <= ep.frames <= 20
+
+
+def test_each_robot_resumes_its_own_episode(tmp_path):
+    root = tmp_path
+    agg, _, _ = open_run(root, robot="ra", eid="a-1")
+    agg.suspend()
+    agg2, _, _ = open_run(root, robot="rb", eid="b-1")
+    agg2.suspend()
+    b, _, _ = make(root)
+    assert sorted(n.rsplit("/", 1)[-1] for n in b.start()) == ["a-1", "b-1"]
+    assert b.open_episodes() == {f"{F}/ra": "a-1", f"{F}/rb": "b-1"}
+
+
+def test_an_aggregator_of_one_fleet_resumes_and_reannounces_only_its_own(tmp_path):
+    agg, _, _ = open_run(tmp_path, robot="ra", eid="a-1")
+    agg.suspend()
+    other, _, _ = make(tmp_path)
+    other.handle_sample(keys.stream("fleetB", "rb", "task"), json.dumps({"t": NOW, "x": 1.0, "y": 0.0}).encode())
+    other.suspend()
+    b, _, _ = make(tmp_path)
+    assert [n.split("/")[0] for n in b.start(fleets={"fleetB"})] == ["fleetB"]
+    assert len(list(tmp_path.rglob("*.mcap.active"))) == 2  # fleetA's journal left to fleetA's aggregator
+
+
+def test_history_replayed_after_a_restart_does_not_archive_a_closed_episode_twice(tmp_path):
+    agg, sink, _ = open_run(tmp_path)
+    put(agg, "episode", {"t": NOW + 1, "action": "end", "seq": 1})
+    assert len(closed(sink)) == 1
+    b, sink2, _ = make(tmp_path)
+    b.start()
+    # what the producers' caches hand a restarted aggregator: the same task, start, samples and end again
+    put(b, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "context": "museum", "seq": 0})
+    put(b, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(5):
+        put(b, "robot", rs(NOW + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "seq": 1})
+    assert not closed(sink2) and b.counters["duplicates"] >= 7
+    put(b, "task", {"t": NOW + 10, "task_id": "t2", "x": 4.0, "y": 0.0, "seq": 1})  # live again: a new episode
+    for k in range(5, 8):
+        put(b, "robot", rs(NOW + 10 + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 11, "action": "end", "seq": 2})
+    (ep,) = closed(sink2)
+    assert ep.frames == 3 and ep.task["task_id"] == "t2"
+
+
+def test_a_replayed_first_sample_is_a_duplicate_not_a_producer_restart(tmp_path):
+    agg, sink, _ = open_run(tmp_path)
+    put(agg, "episode", {"t": NOW + 1, "action": "end", "seq": 1})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})  # history: seq 0, old t
+    assert not agg.open_episodes() and agg.counters["duplicates"] == 1
+    put(agg, "episode", {"t": NOW + 50, "action": "start", "episode": "run-2", "seq": 0})  # a real restart
+    assert agg.open_episodes() == {f"{F}/{R}": "run-2"}
+    assert len(closed(sink)) == 1
