@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import multiprocessing as mp
 import sys
 import tempfile
@@ -49,6 +50,8 @@ RATES_QUICK = (1000, 5000, 20000)
 STEP_S, STEP_S_QUICK = 5.0, 2.0
 RSS_EPISODES, RSS_SAMPLES = 100, 600
 DELIVERED_MIN, OFFERED_MIN, DRAIN_MAX_S = 0.999, 0.99, 1.0
+_RUNS = itertools.count()
+TICK_TARGET = 2048  # bytes of open-episode memory per 10 Hz tick with 5 people (issue 11)
 RATIO_TARGET = 50.0
 ROBOT_FMT = ('{"v":1,"t":%.4f,"seq":%d,"x":%.4f,"y":%.4f,"angle":%.4f,"speed_x":0.5,"speed_y":0.0,'
              '"speed_a":0.1}')
@@ -245,6 +248,10 @@ def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | Non
 
 def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float,
                    root: Path) -> dict[str, Any]:
+    # robots new to the publisher process, and only their samples counted: a new aggregator's advanced
+    # subscriber fetches the earlier steps' samples from the producers' caches (late-join history)
+    tag = next(_RUNS)
+    names = [f"{n}a{tag}" for n in names]
     svc = AggregatorService(session, root, rules=Rules(rate_limit=1e9, idle_timeout=60)).start()
     c = svc.core.counters
     try:
@@ -252,7 +259,7 @@ def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float |
         n_open = pub.call("open", names)
         wait_count(lambda: c["samples"], n_open, stall_s=1.0)
         time.sleep(0.5)  # the latched env/task replies to the start-up query are counted too; let them land
-        base, base_drop, base_lost = c["samples"], c["queue_dropped"], c.get("lost", 0)
+        base_drop, base_lost = c["queue_dropped"], c.get("lost", 0)
         depth = {"max": 0}
         stop = threading.Event()
 
@@ -263,12 +270,22 @@ def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float |
 
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()
+        robots = [(FLEET, n) for n in names]
+
+        def processed() -> int:  # robot samples in this step's episodes (the history of earlier steps' robots,
+            total = 0  # which a new advanced subscriber fetches from their caches, is not counted)
+            for k in robots:
+                st = svc.core.robots.get(k)
+                ep = st.episode if st is not None else None
+                total += ep.builder.counts.get("robot", 0) if ep is not None else 0
+            return total
+
         sent, elapsed = pub.call("run", names, rate, duration, False)
         t_end = time.perf_counter()
-        _, t_last = wait_count(lambda: c["samples"] - base + c["queue_dropped"] - base_drop, sent)
+        _, t_last = wait_count(lambda: processed() + c["queue_dropped"] - base_drop, sent)
         stop.set()
         watcher.join()
-        result = {"sent": sent, "elapsed": elapsed, "received": c["samples"] - base, "bad": c["rejected"],
+        result = {"sent": sent, "elapsed": elapsed, "received": processed(), "bad": c["rejected"],
                   "dropped": c["queue_dropped"] - base_drop, "lost": c.get("lost", 0) - base_lost,
                   "drain": max(0.0, t_last - t_end), "depth": depth["max"], "open": len(svc.core.open_episodes())}
         pub.call("end", names)
@@ -419,7 +436,10 @@ def main() -> int:
         session.close()
         print(f"total wall time {time.perf_counter() - start:.1f} s")
         return 0
-    pub = Publisher(endpoint)
+    # plain publishers: with zenoh.ext advanced ones (their default), every new aggregator of a step would first
+    # ingest the earlier steps' samples from the publishers' caches (late-join history); --publisher-cost
+    # measures what the advanced publishers cost
+    pub = Publisher(endpoint, advanced=False)
     print(f"topology: this process = listening peer on {endpoint} (consumer); 1 publisher process = client "
           f"session, {ROBOTS} Producers (BLOCK, reliable), raw puts of RobotSample JSON (~150 B), round-robin; "
           f"{duration:g} s per step")
@@ -502,6 +522,15 @@ def main() -> int:
                       f"{(value - prev) / RSS_EPISODES / 1024:.0f}" if value != base and "+" in label else ""))
         prev = value
     print(table(("state", "open episodes", "RSS (MiB)", "vs 0 open (MiB)", "KiB per added episode"), rrows))
+    by = {label: value for label, _, value in rss}
+    human_phase = next((v for k, v in by.items() if "humans" in k), None)
+    robot_phase = next((v for k, v in by.items() if "robot samples only" in k), None)
+    if human_phase is not None and robot_phase is not None:
+        # each episode of the robot + humans phase received RSS_SAMPLES ticks of 1 robot + 1 humans sample
+        per_tick = (human_phase - robot_phase) / (RSS_EPISODES * RSS_SAMPLES)
+        verdict = "meets" if per_tick <= TICK_TARGET else "does NOT meet"
+        print(f"open-episode memory per 10 Hz tick (1 robot + 1 humans sample with 5 people): "
+              f"{per_tick:.0f} B ({verdict} the <= {TICK_TARGET} B target)")
     if args.profile:
         print()
         profile_handle()

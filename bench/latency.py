@@ -8,8 +8,9 @@ samples (pre-validated dicts, `json.dumps` + `Producer.publish_raw`; the first r
 shape), then `end`. Robot i starts at i * stagger, so episodes close at different times.
 
 Two server layouts, each on its own listening peer session on 127.0.0.1 (all others are clients):
-  * in-process (`socnav up` style): one process with `AggregatorService` + `WorkerService` on one session;
-  * separate processes: an aggregator process and a worker process.
+  * in-process (`socnav up` layout): `pipeline.LocalPipeline` as `socnav up` runs it: the aggregator in one
+    process, its worker a `socnav worker` child process on a private Unix socket (worker="process");
+  * separate processes: an aggregator process and a worker process (`AggregatorService`, `WorkerService`).
 This process subscribes to `socnav/*/*/episodes/*/score` and, for every result, takes
 `scored_at - closed_at` (worker wall clock minus the aggregator's wall clock at close, same machine), its own
 receive time minus `closed_at`, and its receive time minus the producer's wall clock when it sent `end`.
@@ -23,6 +24,7 @@ import json
 import multiprocessing as mp
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -47,7 +49,8 @@ FRAMES = 150
 POOL = 10
 EPISODES, EPISODES_QUICK = 3, 1
 GAP_S = 1.0  # between a robot's episodes
-P50_TARGET_MS, P99_TARGET_MS = 20.0, 100.0
+P50_TARGET_MS, P99_TARGET_MS = 15.0, 50.0  # separate processes (issue 11)
+UP_P50_TARGET_MS = 25.0  # the `socnav up` layout
 BUNDLED = BENCH.parent / "socnav_stream" / "data" / "sn26-demo.onnx"
 
 
@@ -65,26 +68,32 @@ def _warm(scorer: Any) -> None:
 
 
 def _server(role: str, endpoint: str, archive: str, model: str, conn: Any) -> None:
-    """role: "up" (aggregator + worker, listening), "aggregator" (listening) or "worker" (client)."""
+    """role: "up" (`LocalPipeline`, listening; its worker in a child process), "aggregator" (listening) or
+    "worker" (client)."""
     from socnav_stream.aggregator.assembly import Rules
     from socnav_stream.aggregator.service import AggregatorService
+    from socnav_stream.pipeline import LocalPipeline
     from socnav_stream.sn26 import Scorer
     from socnav_stream.worker.service import WorkerService
 
     log_counts = service_logging()
-    if role == "worker":
-        session = open_session(mode="client", connect=[endpoint])
-    else:
-        session = open_session(listen=[endpoint])
     services: list[Any] = []
-    agg = worker = None
-    if role in ("up", "aggregator"):
+    agg = worker = pipe = None
+    if role == "up":
+        pipe = LocalPipeline(archive, model=model, listen=[endpoint], rules=Rules(idle_timeout=30),
+                             aggregator_id="agg-up", worker_id="w-up", worker="process",
+                             worker_log=subprocess.DEVNULL).start()
+        session, agg = pipe.session, pipe.aggregator
+    else:
+        session = open_session(mode="client", connect=[endpoint]) if role == "worker" else \
+            open_session(listen=[endpoint])
+    if role == "aggregator":
         agg = AggregatorService(session, archive, rules=Rules(idle_timeout=30), ident=f"agg-{role}")
         services.append(agg)
-    if role in ("up", "worker"):
+    if role == "worker":
         scorer = Scorer(model, threads=1)
         _warm(scorer)
-        worker = WorkerService(session, scorer, archive=archive if role == "up" else None, ident=f"w-{role}")
+        worker = WorkerService(session, scorer, ident=f"w-{role}")
         services.append(worker)
     for s in services:
         s.start()
@@ -114,7 +123,10 @@ def _server(role: str, endpoint: str, archive: str, model: str, conn: Any) -> No
         stats["worker"] = dict(worker.counters)
     for s in services:
         s.stop()
-    session.close()
+    if pipe is not None:
+        pipe.stop()
+    else:
+        session.close()
     conn.send(stats)
 
 
@@ -333,7 +345,14 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
 
     with tempfile.TemporaryDirectory(prefix="socnav-latency-stages-") as root:
         published: list[tuple[str, bytes]] = []
-        agg = Aggregator(root, lambda k, v: published.append((k, v)), rules=Rules(idle_timeout=30))
+        announced_at: list[float] = []
+
+        def publish(k: str, v: bytes) -> None:
+            if k.endswith("/closed"):
+                announced_at.append(time.time())
+            published.append((k, v))
+
+        agg = Aggregator(root, publish, rules=Rules(idle_timeout=30))
         for m in range(n):
             ep = eps[m % POOL]
             g = ep["sequence"][0]["goal"]
@@ -360,10 +379,12 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
             timed("aggregator: build the trajectory dict (EpisodeBuilder.trajectory)",
                   lambda state=state: state.episode.builder.trajectory("bench", "agg"))
             published.clear()
-            timed("aggregator: whole close (trajectory, MCAP finish + fsync, JSON write + fsync, announce)",
+            timed("aggregator: whole close (trajectory, announce, then scene + MCAP finish + fsync, JSON + fsync)",
                   lambda put=put, t0=t0: put("episode", EpisodeControl(t=t0 + 20, action="end")))
             payload = next(v for k, v in published if k.endswith("/closed"))
             msg = decode(EpisodeClosed, payload, 64 << 20)
+            stages.setdefault("aggregator: of which closed_at -> announcement published", []).append(
+                1e3 * (announced_at[-1] - msg.closed_at))
             timed("aggregator: of which encode(EpisodeClosed) with the inline trajectory",
                   lambda msg=msg: encode(msg))
             stages.setdefault("(announcement size, KiB)", []).append(len(payload) / 1024)
@@ -448,12 +469,12 @@ def main() -> int:
     print()
     print(table(("stage", "median", "max"), [(n, f"{a:.2f}", f"{b:.2f}") for n, a, b in costs]))
     med = {n: a for n, a, _ in costs}
-    build = med["aggregator: build the trajectory dict (EpisodeBuilder.trajectory)"]
-    whole = med["aggregator: whole close (trajectory, MCAP finish + fsync, JSON write + fsync, announce)"]
+    announce = med["aggregator: of which closed_at -> announcement published"]
     worker = sum(a for n, a in med.items() if n.startswith("worker:"))
-    print(f"uncontended floor of closed_at -> scored_at (closed_at is taken after the trajectory is built): "
-          f"aggregator {whole - build:.1f} ms (whole close {whole:.1f} - trajectory {build:.1f}) + worker "
-          f"{worker:.1f} ms = {whole - build + worker:.1f} ms, plus Zenoh transfer and queueing")
+    print(f"uncontended floor of closed_at -> scored_at (closed_at is taken after the trajectory and its grid are "
+          f"built): aggregator {announce:.1f} ms (closed_at -> announcement published) + worker {worker:.1f} ms = "
+          f"{announce + worker:.1f} ms, plus Zenoh transfer and queueing (the scene messages and the MCAP/JSON "
+          "finish run after the announcement)")
     print()
     layout_arg = args.layout or ("in-process" if args.quick else "both")
     layouts = ("in-process", "separate") if layout_arg == "both" else (layout_arg,)
@@ -489,10 +510,12 @@ def main() -> int:
                 print("   counters: " + ", ".join(f"{k}={v}" for k, v in c.items() if v))
         print("   log records (CLI format, INFO, to /dev/null): "
               + "; ".join(f"{s['role']} {s['log']}" for s in run["servers"]))
-        ok50, ok99 = f["p50"] <= P50_TARGET_MS, f["p99"] <= P99_TARGET_MS
+        t50 = UP_P50_TARGET_MS if layout == "in-process" else P50_TARGET_MS
+        ok50, ok99 = f["p50"] <= t50, f["p99"] <= P99_TARGET_MS
+        p99_note = (f"({'meets' if ok99 else 'does NOT meet'} <= {P99_TARGET_MS:g} ms)" if layout == "separate"
+                    else "(no target)")
         print(f"   closed_at -> scored_at p50 {f['p50']:.1f} ms ({'meets' if ok50 else 'does NOT meet'} <= "
-              f"{P50_TARGET_MS:g} ms), p99 {f['p99']:.1f} ms ({'meets' if ok99 else 'does NOT meet'} <= "
-              f"{P99_TARGET_MS:g} ms)")
+              f"{t50:g} ms), p99 {f['p99']:.1f} ms {p99_note}")
     if tmp_model is not None:
         tmp_model.cleanup()
     print(f"total wall time {time.perf_counter() - start:.1f} s")

@@ -31,11 +31,12 @@ log = logging.getLogger("socnav.exporters")
 LEAF_PATTERNS: dict[str, str] = {
     "closed": keys.ALL_CLOSED,
     "score": keys.ALL_SCORES,
+    "provisional": keys.ALL_PROVISIONAL,
     "errors": keys.ALL_ERRORS,
     "svc-errors": keys.SERVICE_ERRORS,
     "status": keys.ALL_STATUS,
 }
-ROBOT_LEAVES = ("closed", "score", "errors")  # narrowed by --keys; the @svc leaves are service-wide
+ROBOT_LEAVES = ("closed", "score", "errors", "provisional")  # narrowed by --keys; the @svc leaves are service-wide
 CLOSED_MAX_BYTES = 64 << 20  # announcements may carry the trajectory inline (the worker accepts as much)
 
 

@@ -82,7 +82,7 @@ def cmd_fleet_log(args: argparse.Namespace) -> int:
         return FleetLogExporter(session, args.out, fmt=args.format, key_exprs=args.keys, ident=args.id,
                                 cache_size=args.cache_size, dedupe_days=args.dedupe_days or None,
                                 join_wait=args.join_wait,
-                                parquet_interval=args.parquet_interval)
+                                parquet_interval=args.parquet_interval, catalogue=args.catalogue)
 
     return _serve(args, make, lambda e: f"exporter {e.ident} writing {e.fmt} fleet logs into {e.files.dir} "
                                         f"({len(e.files.written)} records already there; Ctrl-C to stop)")
@@ -117,7 +117,7 @@ class _ListenAlias(argparse.Action):
 
 
 def _add_commands(sub: argparse._SubParsersAction) -> None:
-    from socnav_stream._argtypes import hostport, non_negative_float, non_negative_int, positive_int
+    from socnav_stream._argtypes import catalogue_url, hostport, non_negative_float, non_negative_int, positive_int
 
     # `--http HOST:PORT` serves /metrics; `--listen` stays a Zenoh endpoint as in every command (an old
     # `--listen HOST:PORT` still works, with a deprecation warning; conflict_handler="resolve" replaces
@@ -151,6 +151,9 @@ def _add_commands(sub: argparse._SubParsersAction) -> None:
                    help="read only this many recent days for duplicate detection at start (0: all)")
     p.add_argument("--parquet-interval", type=non_negative_float, default=600.0,
                    help="rewrite changed days' Parquet files at least this often, s (600)")
+    p.add_argument("--catalogue", type=catalogue_url, metavar="URL",
+                   help="also record every score in this catalogue (postgresql://USER@HOST/DB, sqlite:///FILE "
+                        "or an archive directory; default: none)")
     _common(p)
     p.set_defaults(run=cmd_fleet_log)
 

@@ -27,6 +27,10 @@ day rotates, every `parquet_interval` seconds for days that changed, at stop, an
 whose parquet is missing or older than its JSONL. Each rewrite is atomic (temporary file + rename), so the
 Parquet files have exactly the JSONL's records and dedupe semantics. Metrics become `metric_<name>`
 columns; nested values (task, context values, samples, archive) are JSON strings. It needs pyarrow.
+
+Catalogue (`--catalogue URL`): every score result written to the log is also recorded in the catalogue's
+`scores` table (keyed by episode and model id; idempotent), off the exporter thread
+(`catalogue.sink.CatalogueSink`); a catalogue failure is logged and counted, the log files are unaffected.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from exporters._base import CLOSED_MAX_BYTES, BaseExporter, ExporterError, check_same_ids, parsed_ids
+from socnav_stream.catalogue.sink import CatalogueSink
 from socnav_stream.wire.codec import decode
 from socnav_stream.wire.messages import EpisodeClosed, ScoreResult
 
@@ -294,7 +299,7 @@ class FleetLogExporter(BaseExporter):
     def __init__(self, session: Any, out_dir: str | os.PathLike[str], *, fmt: str = "jsonl",
                  key_exprs: Sequence[str] | None = None, ident: str | None = None, cache_size: int = 10000,
                  dedupe_days: int | None = None, join_wait: float = 2.0, parquet_interval: float = 600.0,
-                 queue_size: int = 10000, publish_status: bool = True) -> None:
+                 queue_size: int = 10000, publish_status: bool = True, catalogue: str | None = None) -> None:
         if fmt not in ("jsonl", "parquet"):
             raise ExporterError(f"unknown fleet-log format {fmt!r} (jsonl or parquet)")
         if fmt == "parquet":
@@ -313,11 +318,14 @@ class FleetLogExporter(BaseExporter):
         self._dirty: set[str] = set()
         self._last_day: str | None = None
         self._last_parquet = time.monotonic()
+        self.catalogue = CatalogueSink(catalogue, counters=self.counters, name=self.ident) if catalogue else None
 
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> None:
         self.files.open()
+        if self.catalogue is not None:
+            self.catalogue.start()
         if self.fmt == "parquet":
             for day in self.files.days():
                 pq, js = self._parquet_path(day), self.files.path(day)
@@ -333,6 +341,8 @@ class FleetLogExporter(BaseExporter):
                 self._export_parquet()
         finally:
             self.files.close()
+            if self.catalogue is not None:
+                self.catalogue.stop()
 
     def housekeeping(self) -> None:
         if self.fmt == "parquet" and self._dirty and time.monotonic() - self._last_parquet >= self.parquet_interval:
@@ -372,6 +382,8 @@ class FleetLogExporter(BaseExporter):
         ann_d = self.announcements.get((res.fleet, res.robot, res.episode))
         record = build_record(res, ann_d)
         day = day_of(res.scored_at if res.scored_at > 0 else time.time())
+        if self.catalogue is not None:
+            self.catalogue.score(res)
         try:
             self.files.append(record, day)
         except OSError as exc:

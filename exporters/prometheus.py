@@ -7,6 +7,10 @@ Metric families (all in a dedicated `CollectorRegistry`, so nothing else in the 
     socnav_episodes_closed_total{fleet,robot,reason}                  counter   EpisodeClosed
     socnav_sn26_score{fleet,robot,model_id}                           histogram ScoreResult.score
     socnav_sn26_score_last{fleet,robot,model_id}                      gauge     last score
+    socnav_sn26_score_provisional{fleet,robot,model_id}               gauge     latest provisional score of
+                                                                                the robot's open episode
+                                                                                (removed when it closes)
+    socnav_sn26_provisional_frames{fleet,robot,model_id}              gauge     raw frames it covers
     socnav_scoring_errors_total{fleet,robot,model_id}                 counter   ScoreResult without a score
     socnav_episode_human_collision_steps{fleet,robot}                 histogram metrics.human_collision_steps
     socnav_episodes_with_human_collision_total{fleet,robot}           counter   metrics.human_collision >= 1
@@ -45,6 +49,7 @@ import logging
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -213,7 +218,7 @@ class PrometheusExporter(BaseExporter):
     """
 
     name = "prometheus"
-    leaves = ("closed", "score", "errors", "svc-errors", "status")
+    leaves = ("closed", "score", "provisional", "errors", "svc-errors", "status")
 
     def __init__(self, session: Any, *, host: str = "127.0.0.1", port: int = 9464,
                  key_exprs: Sequence[str] | None = None, ident: str | None = None, max_fleets: int = 100,
@@ -234,6 +239,11 @@ class PrometheusExporter(BaseExporter):
                                  buckets=SCORE_BUCKETS, registry=r)
         self.m_score_last = Gauge("socnav_sn26_score_last", "last SN26 score per robot and model", model,
                                   registry=r)
+        self.m_prov = Gauge("socnav_sn26_score_provisional", "latest provisional SN26 score of the robot's open "
+                            "episode (so far; removed at its close)", model, registry=r)
+        self.m_prov_frames = Gauge("socnav_sn26_provisional_frames", "raw frames the provisional score covers",
+                                   model, registry=r)
+        self._prov_of: dict[tuple[str, str], tuple[str, set[str]]] = {}  # robot labels -> (episode, models)
         self.m_score_err = Counter("socnav_scoring_errors", "score results without a score (scoring failed)",
                                    model, registry=r)
         self.m_analytic = {key: Histogram(name, doc, robot, buckets=b, registry=r) for key, name, doc, b in ANALYTIC}
@@ -254,7 +264,7 @@ class PrometheusExporter(BaseExporter):
                                   ["label"], registry=r)
         depth = Gauge("socnav_exporter_queue_depth", "exporter inbox depth", registry=r)
         depth.set_function(self.queue_depth)
-        for m in ("closed", "score", "error", "status"):  # so zero rates show up before the first message
+        for m in ("closed", "score", "provisional", "error", "status"):  # zero rates show before the first message
             self.m_messages.labels(m)
             self.m_malformed.labels(m)
         self.robots = RobotLabels(max_fleets, max_robots_per_fleet, self.m_overflow)
@@ -265,6 +275,7 @@ class PrometheusExporter(BaseExporter):
         self._seen_results = Recent(dedupe)
         self._seen_episodes = Recent(dedupe)
         self._seen_closed = Recent(dedupe)
+        self._ended: OrderedDict[tuple[str, str, str], None] = OrderedDict()  # closed episodes (bounded)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -310,6 +321,8 @@ class PrometheusExporter(BaseExporter):
             self._closed(key, payload)
         elif leaf == "score":
             self._score(key, payload)
+        elif leaf == "provisional":
+            self._provisional(key, payload)
         elif leaf in ("errors", "svc-errors"):
             self._error(leaf, key, payload)
         elif leaf == "status":
@@ -327,6 +340,42 @@ class PrometheusExporter(BaseExporter):
             return
         fleet, robot = self.robots(msg.fleet, msg.robot)
         self.m_closed.labels(fleet, robot, self.reasons(msg.reason or "unknown")).inc()
+        self._end_provisional(fleet, robot, msg.episode)
+
+    def _provisional(self, key: str, payload: bytes) -> None:
+        parsed = parsed_ids(key, "provisional")
+        msg = decode(ScoreResult, payload)
+        check_same_ids(parsed, msg)
+        if not msg.provisional or msg.score is None or not math.isfinite(msg.score):
+            return
+        fleet, robot = self.robots(msg.fleet, msg.robot)
+        model = self.models(msg.model_id or "unknown")
+        episode, models = self._prov_of.get((fleet, robot), ("", set()))
+        if episode != msg.episode:
+            if (fleet, robot, msg.episode) in self._ended:
+                return  # a late provisional of an episode that has closed
+            self._end_provisional(fleet, robot, episode)
+            models = set()
+            self._prov_of[(fleet, robot)] = (msg.episode, models)
+        models.add(model)
+        self.m_prov.labels(fleet, robot, model).set(msg.score)
+        self.m_prov_frames.labels(fleet, robot, model).set(msg.frames)
+
+    def _end_provisional(self, fleet: str, robot: str, episode: str) -> None:
+        """The robot's episode closed (or another one began): its provisional series go away."""
+        self._ended[(fleet, robot, episode)] = None
+        while len(self._ended) > 10_000:
+            self._ended.popitem(last=False)
+        current = self._prov_of.get((fleet, robot))
+        if current is None or current[0] != episode:
+            return
+        for model in current[1]:
+            for g in (self.m_prov, self.m_prov_frames):
+                try:
+                    g.remove(fleet, robot, model)
+                except KeyError:
+                    pass
+        del self._prov_of[(fleet, robot)]
 
     def _score(self, key: str, payload: bytes) -> None:
         parsed = parsed_ids(key, "score")
@@ -337,6 +386,7 @@ class PrometheusExporter(BaseExporter):
             return
         fleet, robot = self.robots(msg.fleet, msg.robot)
         model = self.models(msg.model_id or "unknown")
+        self._end_provisional(fleet, robot, msg.episode)
         if msg.error is not None or msg.score is None or not math.isfinite(msg.score):
             self.m_score_err.labels(fleet, robot, model).inc()
         else:
@@ -363,4 +413,5 @@ class PrometheusExporter(BaseExporter):
         self.m_errors.labels(fleet, robot, rec.kind).inc()
 
 
-_MESSAGE = {"closed": "closed", "score": "score", "errors": "error", "svc-errors": "error", "status": "status"}
+_MESSAGE = {"closed": "closed", "score": "score", "provisional": "provisional", "errors": "error",
+            "svc-errors": "error", "status": "status"}

@@ -144,3 +144,12 @@ def output_file_problem(path: str | os.PathLike[str]) -> str | None:
     if not os.access(p.parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         return f"cannot write {p}: permission denied"
     return None
+
+
+def catalogue_url(text: str) -> str:
+    """`--catalogue`: postgresql://..., sqlite:///FILE, a .sqlite file or directory, or ``none``."""
+    m = re.match(r"^([A-Za-z][A-Za-z0-9+.-]*)://", text)
+    if m and m.group(1).lower() not in ("postgresql", "postgres", "postgresql+psycopg", "sqlite"):
+        raise argparse.ArgumentTypeError(f"unsupported catalogue URL {text!r}: use postgresql://USER@HOST/DB, "
+                                         "sqlite:///FILE, a directory, or none")
+    return text

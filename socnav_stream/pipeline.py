@@ -29,6 +29,7 @@ from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.service import AggregatorService
 from socnav_stream.bus.service import BusService
 from socnav_stream.bus.session import open_session
+from socnav_stream.catalogue.sink import catalogue_target
 from socnav_stream.errors import BusError, SocnavError
 from socnav_stream.wire import keys
 from socnav_stream.worker.service import WorkerService
@@ -57,6 +58,9 @@ class LocalPipeline:
     worker_start_timeout: seconds to wait for the worker process's liveliness token.
     queue_size, on_full: the aggregator's bulk queue capacity and overflow policy.
     opener: opens the session, `opener(mode=, connect=, listen=, config_file=)` (default `open_session`).
+    catalogue: the catalogue of the aggregator and the worker (URL, `.sqlite` file or directory; None: the
+        SQLite file in the archive root; "none": no catalogue).
+    model_dir: a directory the worker watches for new models (hot swap; None: none).
     """
 
     def __init__(self, archive: str | os.PathLike[str], *, scorer: Any = None, model: str | None = None,
@@ -66,7 +70,8 @@ class LocalPipeline:
                  listen: Sequence[str] = (), config_file: str | None = None, session: Any = None,
                  exporters: Sequence[Callable[[Any], BusService]] = (), worker_log: Any = None,
                  worker_start_timeout: float = 60.0, queue_size: int = 20000, on_full: str = "drop",
-                 opener: Callable[..., Any] = open_session) -> None:
+                 opener: Callable[..., Any] = open_session, catalogue: str | os.PathLike[str] | None = None,
+                 model_dir: str | os.PathLike[str] | None = None) -> None:
         if worker not in WORKER_MODES:
             raise SocnavError(f"worker mode {worker!r} must be one of {', '.join(WORKER_MODES)}")
         auto = worker == "auto"
@@ -103,8 +108,11 @@ class LocalPipeline:
                 mode = mode or ("client" if connect and not listen else "peer")
                 session = opener(mode=mode, connect=list(connect), listen=list(listen), config_file=config_file)
         self.session = session
+        self.catalogue = catalogue_target(catalogue, self.archive)
+        self.model_dir = model_dir
         self.aggregator = AggregatorService(session, self.archive, key_exprs=self.key_exprs, rules=rules,
-                                            ident=aggregator_id, queue_size=queue_size, on_full=on_full)
+                                            ident=aggregator_id, queue_size=queue_size, on_full=on_full,
+                                            catalogue=self.catalogue)
         self.worker: WorkerService | None = None
         self.worker_process: subprocess.Popen[bytes] | None = None
         self._exporter_factories = list(exporters)
@@ -137,7 +145,8 @@ class LocalPipeline:
         if self.scorer is None:
             raise SocnavError("an in-process worker needs a scorer")
         self.worker = WorkerService(self.session, self.scorer, key_exprs=self.key_exprs, archive=self.archive,
-                                    ident=self.worker_id).start()
+                                    ident=self.worker_id, catalogue=self.catalogue, model_dir=self.model_dir,
+                                    context_table=self.scorer.context_table if self.context_table else None).start()
 
     def worker_command(self) -> list[str]:
         """The `socnav worker` command line of the worker process."""
@@ -151,6 +160,9 @@ class LocalPipeline:
             cmd += ["--model", str(self.model)]
         if self.context_table:
             cmd += ["--context-table", str(self.context_table)]
+        cmd += ["--catalogue", str(self.catalogue) if self.catalogue is not None else "none"]
+        if self.model_dir is not None:
+            cmd += ["--model-dir", str(self.model_dir)]
         return cmd
 
     def _start_worker_process(self) -> bool:

@@ -143,12 +143,9 @@ def test_every_option_has_help_and_defaults_are_shown():
 
     from socnav_stream.cli import _subparsers, build_parser
 
-    # commands added this round by other parts of the project, not yet covered here (see the CLI report)
-    pending = ("socnav ls", "socnav info", "socnav catalogue", "socnav archive", "socnav render")
     missing = []
     for p in [build_parser(), *_subparsers(build_parser())]:
-        if p.prog.startswith(pending):
-            continue
+        p.complete()  # cli.Parser: options added on first use (e.g. the aggregator's episode rules) too
         for a in p._actions:
             if isinstance(a, argparse._SubParsersAction | argparse._HelpAction | argparse._VersionAction):
                 continue

@@ -243,13 +243,13 @@ def test_case10_a_confirmed_clock_step_closes_as_clock_jump(tmp_path):
 def test_case11_thousands_of_open_episodes_under_a_low_descriptor_limit(tmp_path):
     script = textwrap.dedent(f"""
         import json, resource
-        resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
+        resource.setrlimit(resource.RLIMIT_NOFILE, (128, 128))
         from socnav_stream.aggregator.assembly import Rules
         from socnav_stream.aggregator.core import Aggregator
         sent = []
         agg = Aggregator({str(tmp_path)!r}, lambda k, p: sent.append(k), rules=Rules(flush_interval=0.0,
-                         idle_timeout=1e9, max_open_writers=64))
-        n = 3000
+                         idle_timeout=1e9, max_open_writers=32))
+        n = 1500  # > 11 x the descriptor limit, as 3000 / 256
         for i in range(n):
             k = f"socnav/f/r{{i}}/"
             agg.handle_sample(k + "task", json.dumps({{"t": 1.0, "task_id": "a", "x": 1.0, "y": 0.0}}).encode())
@@ -262,7 +262,7 @@ def test_case11_thousands_of_open_episodes_under_a_low_descriptor_limit(tmp_path
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == {"closed": 3000, "rejected": 0}
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {"closed": 1500, "rejected": 0}
 
 
 ids = st.one_of(st.text(max_size=70), st.sampled_from(["a.mcap", "b.json", "c.score.m", "x\n", "..", "ok-1", "A"]))

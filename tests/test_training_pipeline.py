@@ -33,7 +33,7 @@ training_data = "synthetic ratings (tiny CI run), not human"
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    summary = build_dataset(out, 22, raters=7, answers=88, seed=5, workers=1)
+    summary = build_dataset(out, 22, raters=7, answers=88, seed=5, workers=2)  # same files as workers=1
     return out, summary
 
 

@@ -290,3 +290,26 @@ def test_model_id_and_worker_id_are_validated(scorer):
     with pytest.raises(ValueError):
         ScoringCore(scorer, CollectingSink(), ident="../w")
     assert Path(EXAMPLE).is_file()
+
+
+def test_inline_trajectory_is_cut_out_and_read_by_the_fast_reader(scorer, traj):
+    from socnav_stream.worker.core import split_inline
+
+    key, payload = announce("fa", "r1", "e1", traj)
+    head, inline = split_inline(payload)
+    assert json.loads(inline) == traj and json.loads(head)["trajectory"] is None
+    assert json.loads(head) == {**json.loads(payload), "trajectory": None}
+    assert split_inline(b"not json") == (b"not json", None)
+    assert split_inline(announce("fa", "r1", "e2")[1])[1] is None
+
+    sink = CollectingSink()
+    core = make_core(scorer, sink)
+    assert core.offer(key, payload) == "queued" and core.run() == 1
+    (res,) = sink.decoded(ScoreResult, keys.ALL_SCORES)
+    assert res.score == pytest.approx(scorer.score(json.dumps(traj).encode()).value, abs=1e-7)
+
+    broken = dict(traj, sequence="not a list")  # an invalid inline trajectory: a final failure, same wording
+    key2, payload2 = announce("fa", "r1", "e3", broken)
+    assert core.offer(key2, payload2) == "queued" and core.run() == 1
+    (bad,) = [r for r in sink.decoded(ScoreResult, keys.ALL_SCORES) if r.episode == "e3"]
+    assert bad.score is None and "trajectory is invalid" in (bad.error or "")

@@ -18,6 +18,7 @@ kind, with periodic summaries) and a counter; the episode is untouched.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -33,6 +34,7 @@ from socnav_stream.aggregator import recovery
 from socnav_stream.aggregator.accounting import ErrorLimiter, RateLimiter, StreamSeq
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
 from socnav_stream.aggregator.episodes import EpisodeMachine, OpenEpisode, RobotState, cost, ns
+from socnav_stream.aggregator.provisional import DEFAULT_INTERVAL, ProvisionalFeed
 from socnav_stream.archive import EpisodeRef, EpisodeWriter, Layout, ScoreStore
 from socnav_stream.errors import ArchiveError, InvalidId
 from socnav_stream.wire import keys
@@ -84,12 +86,18 @@ class Aggregator:
     source: this aggregator's id, written into records and archives.
     clock: an object with `monotonic()`, `time()` and `time_ns()` (default the `time` module; tests pass
         `socnav_stream.testing.Clock`).
-    on_closed: optional hook called with every `EpisodeClosed` (e.g. the catalogue).
+    on_closed: optional hook called with every `EpisodeClosed`.
+    catalogue: optional `catalogue.sink.CatalogueSink` (or any object with `closed(msg)`, `announced(fleet,
+        robot, episode)` and `score(result)`): every closed episode, (re-)announcement and recorded score
+        is written into it; it never raises and never blocks (the catalogue can be rebuilt from the files).
+    provisional_interval: seconds of episode time between the open episodes' frame deltas for provisional
+        scores (`aggregator.provisional`; 0: none).
     """
 
     def __init__(self, archive_root: str | os.PathLike[str] | Layout, publish: Publish, *,
                  rules: Rules | None = None, source: str = "aggregator", clock: Any = time,
-                 on_closed: Callable[[EpisodeClosed], None] | None = None) -> None:
+                 on_closed: Callable[[EpisodeClosed], None] | None = None, catalogue: Any = None,
+                 provisional_interval: float = DEFAULT_INTERVAL) -> None:
         self.rules = rules or Rules()
         self.layout = archive_root if isinstance(archive_root, Layout) else Layout(
             Path(archive_root), max_open_files=max(1, self.rules.max_open_writers))
@@ -98,6 +106,7 @@ class Aggregator:
         self.source = source
         self.clock = clock
         self.on_closed = on_closed
+        self.catalogue = catalogue
         self.scores = ScoreStore(self.layout)
         self.robots: OrderedDict[tuple[str, str], RobotState] = OrderedDict()  # least recently active first
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -112,6 +121,7 @@ class Aggregator:
         self._last_sweep = float("-inf")
         self._archived_until: dict[tuple[str, str], float] = {}  # see start(): no episode archived twice
         self._guard_until = float("-inf")
+        self.provisional = ProvisionalFeed(publish, provisional_interval, source, clock.time)
 
     # ------------------------------------------------------------------ errors
 
@@ -160,11 +170,15 @@ class Aggregator:
         parsed = keys.parse(key)
         if parsed is None or parsed.kind not in STREAM_MODELS:
             return  # not a producer stream (announcements, scores, errors, other services)
-        try:
-            fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
-        except InvalidId as exc:
-            self.reject(None, None, key, "bad-key", str(exc), "key")
-            return
+        known = self.robots.get((parsed.fleet, parsed.robot))
+        if known is not None:  # its ids were checked when it was first seen
+            fleet, robot = known.fleet, known.robot
+        else:
+            try:
+                fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
+            except InvalidId as exc:
+                self.reject(None, None, key, "bad-key", str(exc), "key")
+                return
         state = self._state(fleet, robot, key, rx)
         if state is None:
             return
@@ -379,6 +393,7 @@ class Aggregator:
         self._forget_writer(ep)
         self.account(-ep.memory)
         b = ep.builder
+        self.provisional.forget(b.fleet, b.robot, b.episode)
         state = self.robots.get((b.fleet, b.robot))
         if state is not None:  # gaps still open now belong to this episode: nothing can fill them any more
             self._expire_gaps(float("inf"), [state], "before the episode closed", ep)
@@ -387,19 +402,17 @@ class Aggregator:
         if frames < self.rules.min_frames:
             self._refuse_episode(ep, reason, frames)
             return
-        scene.with_grid(traj)  # the dataset format requires the occupancy grid (§A.2)
+        described = scene.describe(traj)  # once: for the grid and for the scene messages
+        if not traj.get("grid"):  # the dataset format requires the occupancy grid (§A.2)
+            traj["grid"] = scene.occupancy_grid(described)
+            described = dataclasses.replace(described, grid=traj["grid"])
         task = b.task
         closed_at = self.clock.time()
         meta = {"reason": reason, "frames": str(frames), "late_samples": str(b.late), "lost_samples": str(b.lost),
                 "rejected_samples": str(b.rejected), "closed_at": repr(closed_at),
                 "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else "",
                 "flags": ",".join(ep.flags)}
-        data = json.dumps(traj, allow_nan=False).encode()  # serialised once: JSON file, attachment, size
-        extra = scene.foxglove.messages(
-            scene.describe(traj), reason=reason, counts={"late": b.late, "lost": b.lost, "rejected": b.rejected},
-            closed_ns=round(closed_at * 1e9), relative_start_ns=round(ep.writer.opened_at * 1e9))
-        mcap_path, json_path = ep.writer.close(data, meta, extra_messages=extra)
-        self._remember(ep.ref)
+        data = json.dumps(traj, allow_nan=False).encode()  # serialised once: JSON file, attachment, announcement
         times = b.robot_samples.times
         msg = EpisodeClosed(
             fleet=b.fleet, robot=b.robot, episode=b.episode, reason=reason,
@@ -407,8 +420,31 @@ class Aggregator:
             samples=dict(b.counts), late_samples=b.late, rejected_samples=b.rejected, lost_samples=b.lost,
             task=task.model_dump(exclude_none=True) if task else None, context=task.context if task else None,
             context_values=list(task.context_values) if task and task.context_values else None,
-            archive=ArchivePaths(mcap=str(mcap_path), trajectory=str(json_path)), aggregator=self.source,
-            closed_at=closed_at)
+            archive=ArchivePaths(mcap=str(self.layout.mcap_path(ep.ref)),
+                                 trajectory=str(self.layout.trajectory_path(ep.ref))),
+            aggregator=self.source, closed_at=closed_at)
+        eid = (b.fleet, b.robot, b.episode)
+        self._remember(ep.ref)
+        self.pending[eid] = _Pending(ep.ref, msg, self.clock.monotonic() + self.rules.announce_retry,
+                                     self.rules.announce_retry)
+        while len(self.pending) > _MAX_PENDING:  # no worker for a long time: the next start finds the rest
+            del self.pending[next(iter(self.pending))]
+        # finish the files first, then announce: a `closed` announcement always names an archived episode
+        # (a kill between the two leaves a closed episode that the next start re-announces; announcing first
+        # would let a kill leave an announced episode that the next start resumes as open)
+        extra = scene.foxglove.messages(
+            described, reason=reason, counts={"late": b.late, "lost": b.lost, "rejected": b.rejected},
+            closed_ns=round(closed_at * 1e9), relative_start_ns=round(ep.writer.opened_at * 1e9))
+        try:
+            ep.writer.close(data, meta, extra_messages=extra)
+        except BaseException:  # not archived after all: no score record may name it (the .active stays)
+            self.pending.pop(eid, None)
+            self.closed_index.pop(eid, None)
+            raise
+        head = encode(msg)
+        payload = head[:-1] + b',"trajectory":' + data + b"}" if len(data) <= self.rules.inline_limit else head
+        self.counters["announced"] += 1
+        self.publish(keys.closed(*eid), payload)
         self.counters["episodes_closed"] += 1
         log.info("episode closed: %s/%s %s reason=%s frames=%d", b.fleet, b.robot, b.episode, reason, frames)
         if self.on_closed is not None:
@@ -416,17 +452,15 @@ class Aggregator:
                 self.on_closed(msg)
             except Exception:
                 log.exception("on_closed hook failed")
-        self.pending[(b.fleet, b.robot, b.episode)] = _Pending(
-            ep.ref, msg, self.clock.monotonic() + self.rules.announce_retry, self.rules.announce_retry)
-        while len(self.pending) > _MAX_PENDING:  # no worker for a long time: the next start finds the rest
-            del self.pending[next(iter(self.pending))]
-        if len(data) <= self.rules.inline_limit:
-            msg = msg.model_copy(update={"trajectory": traj})
-        self._announce(msg)
+        if self.catalogue is not None:
+            self.catalogue.closed(msg)
+            self.catalogue.announced(*eid)
 
     def _announce(self, msg: EpisodeClosed) -> None:
         self.counters["announced"] += 1
         self.publish(keys.closed(msg.fleet, msg.robot, msg.episode), encode(msg))
+        if self.catalogue is not None:
+            self.catalogue.announced(msg.fleet, msg.robot, msg.episode)
 
     def _refuse_episode(self, ep: OpenEpisode, reason: str, frames: int) -> None:
         b = ep.builder
@@ -473,6 +507,7 @@ class Aggregator:
         if abs(now - self._last_sweep) < SWEEP_INTERVAL:
             return  # the sweeps below visit every robot: a few times a second is enough
         self._last_sweep = now
+        self.provisional.sweep(ep.builder for ep in list(self._writers.values()))
         if self._archived_until and self.clock.monotonic() > self._guard_until:
             self._archived_until = {}
         self.machine.expire(iter(list(self.robots.values())), now)
@@ -562,6 +597,9 @@ class Aggregator:
         self.publish(keys.SERVICE_ERRORS, encode(rec))
 
     def _reannounce(self, now: float) -> None:
+        """Re-announce due pending episodes. Done means a result by *any* model id: an episode scored by a
+        model that a worker has since replaced is not re-announced (the worker catches up its backlog for
+        the new model itself, see `worker.core`)."""
         due = [k for k, p in self.pending.items() if p.due <= now][:_REANNOUNCE_PER_TICK]
         for k in due:
             p = self.pending[k]
@@ -595,6 +633,9 @@ class Aggregator:
             self.counters["scores_refused"] += 1
             self.reject(None, None, key, "invalid", f"score not recorded: {exc}", "score")
             return False
+        if res.provisional:  # a score of an open episode so far: never the episode's score
+            self.counters["scores_refused"] += 1
+            return False
         if (res.fleet, res.robot, res.episode) != (fleet, robot, episode):
             self.counters["scores_refused"] += 1
             self.reject(None, None, key, "invalid", f"score body names {res.fleet}/{res.robot}/{res.episode}, "
@@ -604,7 +645,10 @@ class Aggregator:
         if ref is None:
             return False
         self.pending.pop((fleet, robot, episode), None)
-        new = self.scores.record(ref, res.model_dump(mode="json"))
+        record = res.model_dump(mode="json")
+        new = self.scores.record(ref, record)
+        if self.catalogue is not None:  # also when not new here: a worker sharing the archive recorded it first
+            self.catalogue.score(record)
         if new:
             self.counters["scores_recorded"] += 1
         return new

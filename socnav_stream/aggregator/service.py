@@ -27,6 +27,7 @@ from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
 from socnav_stream.bus.advanced import CausalOrder
 from socnav_stream.bus.service import BusService, Inbound, Request
+from socnav_stream.catalogue.sink import CatalogueSink
 from socnav_stream.wire import keys
 from socnav_stream.wire.messages import EpisodeClosed, ServiceStatus
 
@@ -47,13 +48,17 @@ class AggregatorService(BusService):
     session: an open Zenoh session; archive: the archive directory; key_exprs: what to ingest (e.g.
     ``socnav/fleetA/**``); rules: episode rules and budgets; ident: aggregator id; queue_size: bulk queue
     capacity; on_full: "drop" or "block"; close_on_exit: close open episodes on stop (else they stay
-    resumable); on_closed: optional hook for every closed episode (e.g. the catalogue).
+    resumable); on_closed: optional hook for every closed episode; catalogue: the catalogue to index closed
+    episodes, announcements and scores in (URL, `.sqlite` file or archive directory; None: none), written
+    off the processing thread by a `catalogue.sink.CatalogueSink` whose failures are logged and counted,
+    never stopping ingest; catalogue_sync: sync new archive files into it at start.
     """
 
     def __init__(self, session: Any, archive: Any, *, key_exprs: Sequence[str] = ("socnav/**",),
                  rules: Rules | None = None, ident: str | None = None, queue_size: int = 20000,
                  on_full: str = "drop", close_on_exit: bool = False,
-                 on_closed: Callable[[EpisodeClosed], None] | None = None) -> None:
+                 on_closed: Callable[[EpisodeClosed], None] | None = None, catalogue: Any = None,
+                 catalogue_sync: bool = True) -> None:
         super().__init__(session, role="aggregator", ident=ident, bulk_size=queue_size, on_full=on_full)
         self.key_exprs = list(key_exprs)
         self.status_keys = ",".join(self.key_exprs)
@@ -61,9 +66,15 @@ class AggregatorService(BusService):
         self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident, on_closed=on_closed)
         self.core.counters.update(self.counters)
         self.counters = self.core.counters
+        self.catalogue: CatalogueSink | None = None
+        if catalogue is not None:
+            self.catalogue = CatalogueSink(catalogue, archive_root=self.core.root, counters=self.counters,
+                                           sync_layout=self.core.layout if catalogue_sync else None,
+                                           name=self.ident)
+            self.core.catalogue = self.catalogue
         self._held: deque[Inbound] = deque()  # control items waiting for the bulk samples received before them
         self._bulk_pos = float("-inf")
-        self._known: OrderedDict[tuple[str, str], None] = OrderedDict()
+        self._known: OrderedDict[str, None] = OrderedDict()  # "socnav/<fleet>/<robot>" of robots already seen
         self._fetches: queue.Queue[str | None] = queue.Queue(maxsize=1000)
         self._fetcher: threading.Thread | None = None
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
@@ -95,6 +106,8 @@ class AggregatorService(BusService):
             self.subscribe_advanced(kx, callback=route, history_age=self.history_age)
             self.queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory", "query")
         self.watch_liveliness(keys.alive("robot", "**"))
+        if self.catalogue is not None:
+            self.catalogue.start()
         fleets = {_fleet_of(kx) for kx in self.key_exprs}
         resumed = self.core.start(None if "*" in fleets else fleets)
         if resumed:
@@ -106,12 +119,18 @@ class AggregatorService(BusService):
                 self._fetch(f"{keys.ROOT}/{_fleet_of(kx)}/*/{s}")
 
     def on_stop(self) -> None:
-        """Release held control messages, then leave open episodes resumable (or close them)."""
+        """Apply what is still held (ordering buffer, control hold), then leave open episodes resumable (or
+        close them)."""
+        held = self._order.drain()
+        if held:
+            self.handle_batch(held)
         self._release(float("inf"))
         if self.close_on_exit:
             self.core.shutdown("shutdown")
         else:
             self.core.suspend()
+        if self.catalogue is not None:
+            self.catalogue.stop()
         self._fetches.put(None)
         if self._fetcher is not None:
             self._fetcher.join(timeout=5)
@@ -195,6 +214,9 @@ class AggregatorService(BusService):
             elif kind == "query":
                 self._safe(self._answer, item.extra)
             elif kind == "close-all":
+                held = self._order.drain()  # samples still being put in order belong before the close
+                if held:
+                    self.handle_batch(held)
                 self._release(float("inf"))
                 reason, done = item.extra
                 self._safe(core.shutdown, reason)
@@ -210,16 +232,16 @@ class AggregatorService(BusService):
             self._maybe_fetch(item.key)
 
     def _maybe_fetch(self, key: str) -> None:
+        if key.rsplit("/", 1)[0] in self._known:  # the common case, without parsing the key again
+            return
         parsed = keys.parse(key)
         if parsed is None:
             return
         robot = (parsed.fleet, parsed.robot)
-        if robot in self._known:
-            return
         state = self.core.robots.get(robot)
         if state is None:
             return
-        self._known[robot] = None
+        self._known[key.rsplit("/", 1)[0]] = None
         if len(self._known) > _KNOWN:
             self._known.popitem(last=False)
         if state.env is None:

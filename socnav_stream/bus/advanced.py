@@ -212,8 +212,9 @@ def read_order(sample: Any) -> tuple[bytes, int] | None:
 class _Source:
     instance: bytes
     next: int | None = None  # next counter to release (None: still settling)
-    buf: dict[int, Any] | None = None
-    since: float = 0.0  # when the current wait began (settle start, or the head gap)
+    buf: dict[int, tuple[Any, float]] | None = None  # counter -> (item, arrival)
+    since: float = 0.0  # when settling began
+    settled: float = float("inf")  # when settling ended: what arrived before waits for no gap
 
 
 class CausalOrder:
@@ -263,9 +264,7 @@ class CausalOrder:
                 out.append(item)  # older than what was released: a duplicate (or a very late straggler)
                 continue
             if counter not in st.buf:
-                if not st.buf and st.next is not None:
-                    st.since = now  # a wait (for a gap, if any) starts now
-                st.buf[counter] = item
+                st.buf[counter] = (item, now)
                 self.held += 1
             touched.add(src)
         for src in touched:
@@ -281,7 +280,7 @@ class CausalOrder:
         out: list[Any] = []
         st = self._sources.get(self.source_of(key))
         if st is not None and st.buf:
-            st.since = now - self.hold
+            st.settled = now  # everything held now waits for no gap any more
             self._release(self.source_of(key), now, out)
         return out
 
@@ -293,24 +292,40 @@ class CausalOrder:
             if now - st.since < self.settle:
                 return
             st.next = min(buf) if buf else 0
+            st.settled = now  # the history fetched while settling is complete: its gaps are not waited for
         while buf:
             if st.next in buf:
-                out.append(buf.pop(st.next))
+                out.append(buf.pop(st.next)[0])
                 self.held -= 1
                 st.next += 1
-                st.since = now
                 continue
-            if now - st.since < self.hold:
-                return
+            head = min(buf)
+            arrived = buf[head][1]
+            if arrived > st.settled and now - arrived < self.hold:
+                return  # a gap behind a recent item: wait for the transport to recover it
             self.gaps_given_up += 1
-            st.next = min(buf)  # the gap is given up: what fills it later passes through as an old counter
-        st.since = now
+            st.next = head  # the gap is given up: what fills it later passes through as an old counter
 
     def _flush(self, src: str, out: list[Any]) -> None:
         st = self._sources.pop(src)
         for counter in sorted(st.buf or {}):
-            out.append((st.buf or {})[counter])
+            out.append((st.buf or {})[counter][0])
             self.held -= 1
+
+    def drain(self) -> list[Any]:
+        """Release everything held now, each producer's items in counter order (for a stop or a close-all:
+        nothing held is ever left behind). Later items of the same producers pass straight through."""
+        out: list[Any] = []
+        for st in self._sources.values():
+            buf = st.buf
+            if not buf:
+                continue
+            out.extend(buf[c][0] for c in sorted(buf))
+            self.held -= len(buf)
+            st.next = max(max(buf) + 1, st.next or 0)
+            st.settled = st.since
+            buf.clear()
+        return out
 
     def waiting(self) -> int:
         """Items held now."""

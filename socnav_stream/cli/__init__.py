@@ -16,7 +16,7 @@ import signal
 import socket
 import sys
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from exporters import cli as _exporters
@@ -68,7 +68,58 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 class Parser(argparse.ArgumentParser):
-    """Usage errors as one line naming the command, then exit 2 (argparse prints the whole usage)."""
+    """Usage errors as one line naming the command, then exit 2 (argparse prints the whole usage).
+
+    `description` may be a callable returning the text: it is called only when the help is shown, so a
+    description built from heavy modules (e.g. the metric rules) costs nothing at start-up."""
+
+    @property  # type: ignore[override]
+    def description(self) -> str | None:
+        text = self.__dict__.get("_description")
+        return text() if callable(text) else text
+
+    @description.setter
+    def description(self, value: Any) -> None:
+        self.__dict__["_description"] = value
+
+    def defer(self, add: Callable[[argparse.ArgumentParser], None]) -> None:
+        """Call `add(self)` (which adds arguments) only when this parser parses or shows its help.
+
+        The arguments land where `defer` was called, as if `add(self)` had run then. For options whose
+        definition needs a heavy import (the aggregator's episode rules), so other commands start fast.
+        """
+        groups = self._action_groups
+        self.__dict__.setdefault("_deferred", []).append(
+            (add, len(self._actions), len(groups), [len(g._group_actions) for g in groups]))
+
+    def complete(self) -> Parser:
+        """Run the deferred `add`s (last first, so the recorded positions stay valid); returns self."""
+        pending = self.__dict__.get("_deferred") or []
+        while pending:
+            add, n_actions, n_groups, group_sizes = pending.pop()
+            groups_before = list(self._action_groups)
+            sizes_before = [len(g._group_actions) for g in groups_before]
+            actions_before = len(self._actions)
+            add(self)
+            self._actions[n_actions:] = self._actions[actions_before:] + self._actions[n_actions:actions_before]
+            for i, (g, size) in enumerate(zip(groups_before, sizes_before, strict=True)):
+                at = group_sizes[i] if i < n_groups else size  # groups made after `defer` keep their order
+                g._group_actions[at:] = g._group_actions[size:] + g._group_actions[at:size]
+            new_groups = self._action_groups[len(groups_before):]
+            self._action_groups[n_groups:] = new_groups + self._action_groups[n_groups:len(groups_before)]
+        return self
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        self.complete()
+        return super().parse_known_args(args, namespace)
+
+    def format_help(self) -> str:
+        self.complete()
+        return super().format_help()
+
+    def format_usage(self) -> str:
+        self.complete()
+        return super().format_usage()
 
     def error(self, message: str) -> Any:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
@@ -94,11 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
         group.register(sub)
     for child in _subparsers(parser):
         child.formatter_class = HelpFormatter
-        if not any("--debug" in a.option_strings for a in child._actions):
-            # SUPPRESS: `socnav --debug CMD` keeps working, `socnav CMD --debug` sets it too
-            child.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                               help="show tracebacks and debug logs")
+        if isinstance(child, Parser) and child.__dict__.get("_deferred"):
+            child.defer(_add_debug)  # after the deferred options, as if they had been added at once
+        else:
+            _add_debug(child)
     return parser
+
+
+def _add_debug(child: argparse.ArgumentParser) -> None:
+    if not any("--debug" in a.option_strings for a in child._actions):
+        # SUPPRESS: `socnav --debug CMD` keeps working, `socnav CMD --debug` sets it too
+        child.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                           help="show tracebacks and debug logs")
 
 
 _RUST_PLACE = re.compile(r"\s*at /\S+?\.rs:\d+\.?")

@@ -381,7 +381,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ls", help="list archived episodes (queries the catalogue)",
                        description="Times: YYYY-MM-DD[THH:MM] (UTC), epoch seconds, or an age like 2h, 3d. "
                                    "--since/--until select by episode start.")
-    p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("archive", metavar="ARCHIVE", help="archive root directory (as given to the aggregator's --archive)")
     p.add_argument("--fleet", action="append", help="only this fleet (repeatable)")
     p.add_argument("--robot", action="append", help="only this robot (repeatable)")
     p.add_argument("--since", metavar="T", help="started at or after T")
@@ -391,8 +391,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reason", metavar="TEXT", help="close reason, exact or a glob (e.g. 'idle*')")
     p.add_argument("--model", metavar="ID", help="only episodes with a result by this model; show its score")
     p.add_argument("--tag", help="only episodes with this tag")
-    p.add_argument("--state", choices=("closed", "announced", "scored", "unscored"))
-    p.add_argument("--limit", type=int)
+    p.add_argument("--state", choices=("closed", "announced", "scored", "unscored"),
+                   help="scored / unscored (by --model, else by any model); closed, announced: that state and "
+                        "not scored yet")
+    p.add_argument("--limit", type=int, metavar="N", help="at most N episodes, the earliest started first")
     p.add_argument("--json", action="store_true", help="one JSON object per episode")
     p.add_argument("--catalogue", metavar="URL", help=cat_help)
     p.add_argument("--no-sync", action="store_true", help="do not first index new files of ARCHIVE")
@@ -403,13 +405,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="an episode MCAP, or EPISODE / FLEET/ROBOT/EPISODE with --archive")
     p.add_argument("--archive", metavar="DIR", help="archive to look the episode (and its scores) up in")
     p.add_argument("--catalogue", metavar="URL", help=cat_help)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="the summary as one JSON object")
     p.set_defaults(run=cmd_info)
 
     p = sub.add_parser("catalogue", help="the episode catalogue (SQLite in the archive, or PostgreSQL)")
     csub = p.add_subparsers(dest="catalogue_command", metavar="SUBCOMMAND", required=True)
     q = csub.add_parser("rebuild", help="recreate the catalogue from the archive's files")
-    q.add_argument("archive", metavar="ARCHIVE")
+    q.add_argument("archive", metavar="ARCHIVE", help="archive root directory to index")
     q.add_argument("--catalogue", metavar="URL", help=cat_help)
     q.add_argument("--incremental", action="store_true", help="only new or changed episodes")
     q.add_argument("--no-hash", action="store_true", help="skip sha256 of the files (faster)")
@@ -420,7 +422,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = asub.add_parser("prune", help="delete old episodes by age and/or total size",
                         description="Never deletes open (.active) or unscored episodes (unless "
                                     "--include-unscored). Age first, then oldest first down to --max-size.")
-    q.add_argument("archive", metavar="ARCHIVE")
+    q.add_argument("archive", metavar="ARCHIVE", help="archive root directory to prune")
     q.add_argument("--older-than", type=_days, metavar="DAYS", help="delete episodes closed more than DAYS ago")
     q.add_argument("--max-size", metavar="SIZE", help="then delete oldest until the archive fits, e.g. 50G, 500M")
     q.add_argument("--keep-rated", action="store_true", help="never delete rated episodes")

@@ -9,21 +9,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from socnav_stream._argtypes import non_negative_int, output_file_problem, positive_float, writable_dir_problem
 from socnav_stream._paths import safe_component
 from socnav_stream._progress import Progress
 from socnav_stream.cli._archive import read_input, validate_input
-from socnav_stream.context import load_table, resolve_context
 from socnav_stream.errors import SocnavError, TrajectoryError
-from socnav_stream.features import FEATURE_NAMES, METRICS, MODES, compute_steps, episode_arrays
-from socnav_stream.features.analytic import metrics_from_steps
-from socnav_stream.features.matrix import normalise, raw_matrix
-from socnav_stream.schemas import check_all, default_dir, write_all
-from socnav_stream.sim import example_trajectory
-from socnav_stream.spec import read_trajectory, write_trajectory
-from socnav_stream.spec.validate import EXIT_CODES
+
+# heavy modules (numpy, pydantic models, features) are imported inside the commands: start-up stays short
+
+MODES: tuple[str, ...] = ("reference", "clean")  # == features.MODES (tests/test_cli_mistakes.py checks)
 
 
 def _warn(msg: str) -> None:
@@ -58,6 +52,9 @@ def _load(path: str) -> Any:
 # ---------------------------------------------------------------- validate
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from socnav_stream.spec import write_trajectory
+    from socnav_stream.spec.validate import EXIT_CODES
+
     worst = 0
     out_dir = Path(args.fix) if args.fix else None
     if out_dir:
@@ -94,6 +91,12 @@ def cmd_validate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- features
 
 def cmd_features(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from socnav_stream.context import load_table, resolve_context
+    from socnav_stream.features import FEATURE_NAMES, compute_steps, episode_arrays
+    from socnav_stream.features.matrix import normalise, raw_matrix
+
     if not args.output and not args.json:
         raise SocnavError("give --output OUT.npy or --json")
     if args.output:
@@ -125,6 +128,11 @@ def cmd_features(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- metrics
 
 def cmd_metrics(args: argparse.Namespace) -> int:
+    from socnav_stream.features import compute_steps, episode_arrays
+    from socnav_stream.features.analytic import metrics_from_steps
+    from socnav_stream.sim import example_trajectory
+    from socnav_stream.spec import read_trajectory
+
     sources: list[tuple[str, Any]] = []
     if args.example:
         sources.append(("<bundled example>", read_trajectory(example_trajectory())))
@@ -159,6 +167,8 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- schemas
 
 def cmd_schemas(args: argparse.Namespace) -> int:
+    from socnav_stream.schemas import check_all, default_dir, write_all
+
     directory = Path(args.dir) if args.dir else default_dir()
     if args.check:
         stale = check_all(directory)
@@ -170,6 +180,13 @@ def cmd_schemas(args: argparse.Namespace) -> int:
     for path in write_all(directory):
         print(path)
     return 0
+
+
+def _metrics_description() -> str:
+    """`socnav metrics --help` text (a callable: `cli.Parser` calls it only when help is shown)."""
+    from socnav_stream.features import METRICS
+
+    return "Metrics and their aggregation rules:\n" + "\n".join(f"  {m.name}: {m.rule}" for m in METRICS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -191,10 +208,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--raw", action="store_true", help="with --json: unnormalised values")
     p.set_defaults(run=cmd_features)
 
-    rules = "\n".join(f"  {m.name}: {m.rule}" for m in METRICS)
     p = sub.add_parser("metrics", help="analytic trajectory-level metrics (SN26_SPEC G.3)",
-                       formatter_class=argparse.RawDescriptionHelpFormatter,
-                       description="Metrics and their aggregation rules:\n" + rules)
+                       formatter_class=argparse.RawDescriptionHelpFormatter, description=_metrics_description)
     p.add_argument("files", nargs="*", metavar="FILE", help="SocNav trajectory .json or episode .mcap file(s)")
     p.add_argument("--example", action="store_true", help="include the bundled example episode")
     p.add_argument("--json", action="store_true", help="one JSON object per file")

@@ -4,7 +4,9 @@ The Zenoh session is process-local (plus a private Unix socket for the worker pr
 the machine.
 
 Simulated robots publish samples; the aggregator archives episodes into ./socnav-data; the worker scores
-them with the bundled model; every scored episode is printed as a table row. Ctrl-C stops the robots,
+them with the bundled model; every scored episode is printed as a table row, and every open episode a
+provisional row ("recording... so far", score of the episode so far, every 10 s of episode time, marked
+"~"). Ctrl-C stops the robots,
 closes their open episodes and waits for their scores, so nothing closed is lost.
 """
 
@@ -22,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from socnav_stream._argtypes import archive_dir, non_negative_float, non_negative_int, positive_int
-from socnav_stream.cli._stream import _rate
+from socnav_stream.cli._stream import _rate, add_catalogue_arg, add_model_dir_arg
 
 COLUMNS = ("robot", "episode", "duration", "close reason", "SN26", "collisions", "min dist")
 
@@ -36,6 +38,13 @@ def _row(res: dict[str, Any]) -> str:
     return (f"{res['robot']:<10} {res['episode']:<30} {dur if dur is not None else 0:>7.1f}s "
             f"{res.get('reason', '')[:18]:<18} {score:>6} {coll:>10} "
             f"{(f'{mind:.2f} m' if mind is not None else '-'):>9}")
+
+
+def _provisional_row(res: dict[str, Any]) -> str:
+    """A row for the provisional score of an open episode (the episode so far; marked with "~")."""
+    score = f"~{res['score']:.3f}" if res.get("score") is not None else "-"
+    return (f"{res['robot']:<10} {res['episode']:<30} {res.get('frames', 0):>5} fr "
+            f"{'recording... so far':<18} {score:>6}")
 
 
 def _show_worker_problems(log_file: Any) -> None:
@@ -63,7 +72,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # over a private Unix socket (or in this process if that fails)
     worker_log = tempfile.TemporaryFile()
     pipe = LocalPipeline(archive, scorer=scorer, model=args.model, context_table=str(table.source),
-                         aggregator_id="demo-aggregator", worker_id="demo-worker", worker_log=worker_log)
+                         aggregator_id="demo-aggregator", worker_id="demo-worker", worker_log=worker_log,
+                         catalogue=args.catalogue, model_dir=args.model_dir)
     session = pipe.session
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -76,10 +86,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
         res = json.loads(sample.payload.to_bytes())
         with lock:
             results.append(res)
+            final.add(res.get("episode", ""))
             print(_row(res), flush=True)
         printed.set()
 
+    final: set[str] = set()
+
+    def on_provisional(sample: Any) -> None:  # rows for open episodes, until their final row
+        res = json.loads(sample.payload.to_bytes())
+        with lock:
+            if res.get("provisional") and res.get("episode") not in final:
+                print(_provisional_row(res), flush=True)
+
     sub = session.declare_subscriber(keys.ALL_SCORES, on_score)
+    prov_sub = session.declare_subscriber(keys.ALL_PROVISIONAL, on_provisional)
     pipe.start()
     agg = pipe.aggregator
     info = scorer.info
@@ -115,6 +135,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         while time.monotonic() < deadline and len(results) < agg.core.counters["episodes_closed"]:
             time.sleep(0.05)  # the last rows are on their way to this process's subscriber
         sub.undeclare()
+        prov_sub.undeclare()
         pipe.stop()
         _show_worker_problems(worker_log)
     with lock:
@@ -125,9 +146,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     mcaps = sorted(archive.rglob("*.mcap"))
     if mcaps:
         print(f"  e.g. {mcaps[-1]}  (+ the SocNav trajectory .json beside it, score records in .scores/)")
-    print("Open an .mcap in Foxglove (https://app.foxglove.dev or the desktop app): File > Open local file;")
-    print("each stream is a topic (/robot, /humans, /objects, /task, /env, /episode), the trajectory is an")
-    print("attachment and the episode, close reason and score are metadata.")
+    print("Open an .mcap in Foxglove (https://app.foxglove.dev or the desktop app): File > Open local file,")
+    print("with the layout deploy/foxglove-layout.json: /scene, /tf and /events draw the episode; each raw")
+    print("stream is a topic (/robot, /humans, ...), the trajectory an attachment, episode and close metadata.")
+    print("Scores: `socnav ls ARCHIVE` and `socnav info EPISODE --archive ARCHIVE`.")
     sys.stdout.flush()
     return 0
 
@@ -141,4 +163,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--archive", default="socnav-data", type=archive_dir,
                    help="archive directory (./socnav-data; created if missing, must be writable)")
     p.add_argument("--model", help="SN26 ONNX model (default: the bundled demo model)")
+    add_catalogue_arg(p)
+    add_model_dir_arg(p)
     p.set_defaults(run=cmd_demo)

@@ -8,11 +8,9 @@ import json
 import os
 import re
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.bus.service import BusService, Inbound
 from socnav_stream.errors import SceneError, SocnavError
 
 
@@ -85,51 +83,18 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-class ViewService(BusService):
-    """`socnav view` on one Zenoh session: the `scene.view.FoxgloveView` fed by a subscription.
+def __getattr__(name: str) -> Any:
+    """`ViewService` lives in `cli._view` (it needs `bus.service`, imported only when used)."""
+    if name == "ViewService":
+        from socnav_stream.cli._view import ViewService
 
-    session: an open Zenoh session; key_expr: what to show (e.g. `socnav/fleetA/**`); host, port: where the
-    WebSocket server listens (port 0: any free port, see `port`); rate: scene updates per second. Samples
-    are best-effort (one bulk queue): a view must never slow the fleet down."""
-
-    def __init__(self, session: Any, *, key_expr: str = "socnav/**", host: str = "127.0.0.1", port: int = 8765,
-                 rate: float = 10.0, ident: str | None = None, **kw: Any) -> None:
-        from socnav_stream.scene.view import FoxgloveView
-
-        super().__init__(session, role="exporter", ident=ident or f"view-{os.getpid()}", **kw)
-        self.key_expr = self.status_keys = key_expr
-        self.view = FoxgloveView(host=host, port=port)
-        self.rate = rate
-        self._next = 0.0
-
-    @property
-    def port(self) -> int:
-        return self.view.port
-
-    def on_start(self) -> None:
-        self.view.start()
-        try:
-            self.subscribe(self.key_expr, "sample")
-        except BaseException:
-            self.view.stop()
-            raise
-
-    def handle_batch(self, batch: Sequence[Inbound]) -> None:
-        for item in batch:
-            self.view.handle(item.key, item.payload, item.rx_ns)
-
-    def tick(self, now: float) -> None:
-        if now >= self._next:
-            self._next = now + 1.0 / self.rate
-            self.view.publish()
-            self.counters.update(self.view.core.counters)
-
-    def on_stop(self) -> None:
-        self.view.stop()
+        return ViewService
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def cmd_view(args: argparse.Namespace) -> int:
     from socnav_stream.bus.cli import open_bus, wait_for_signal
+    from socnav_stream.cli._view import ViewService
 
     session = open_bus(args)
     try:
@@ -153,7 +118,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    ".mp4: every frame at --fps, in episode time) in the style of the rating "
                                    "videos. Needs the `render` extra: pip install 'socnav-stream[render]'.")
     p.add_argument("file", metavar="FILE", help="trajectory .json or episode .mcap")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.png|.gif|.mp4")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.png|.gif|.mp4",
+                   help="picture or animation to write; the suffix chooses the format")
     p.add_argument("--frame", type=int, help="frame to draw for .png (default: the last; negative: from the end)")
     p.add_argument("--fps", type=_positive, default=10.0, help="animation frames per second of episode time (10)")
     p.add_argument("--size", type=_size, default=(800, 640), metavar="WxH", help="pixels (800x640)")

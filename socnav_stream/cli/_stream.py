@@ -13,6 +13,7 @@ from typing import Any
 
 from socnav_stream._argtypes import (
     archive_dir,
+    catalogue_url,
     identifier,
     non_negative_float,
     non_negative_int,
@@ -86,10 +87,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def _aggregator(args: argparse.Namespace, session: Any) -> Any:
     from socnav_stream.aggregator.service import AggregatorService
+    from socnav_stream.catalogue.sink import catalogue_target
 
     return AggregatorService(session, args.archive, key_exprs=args.keys or ["socnav/**"], rules=rules_from(args),
                              ident=args.id, queue_size=args.queue_size, on_full=args.on_full,
-                             close_on_exit=getattr(args, "close_on_exit", False))
+                             close_on_exit=getattr(args, "close_on_exit", False),
+                             catalogue=catalogue_target(getattr(args, "catalogue", None), args.archive))
 
 
 def cmd_aggregator(args: argparse.Namespace) -> int:
@@ -106,6 +109,7 @@ def cmd_aggregator(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    from socnav_stream.catalogue.sink import catalogue_target
     from socnav_stream.pipeline import exit_with_parent
     from socnav_stream.worker.service import WorkerService, parse_shard
 
@@ -114,7 +118,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     session = open_bus_retrying(args)  # a service started before its router waits for it
     svc = WorkerService(session, scorer, key_exprs=tuple(args.keys or ["socnav/**"]), shard=shard,
                         archive=args.archive, ident=args.id, max_batch=args.max_batch,
-                        rescan_interval=args.rescan_interval)
+                        rescan_interval=args.rescan_interval,
+                        catalogue=catalogue_target(args.catalogue, args.archive), model_dir=args.model_dir,
+                        context_table=scorer.context_table if args.context_table else None)
     stop = threading.Event()
     if args.exit_with_parent:
         exit_with_parent(args.exit_with_parent, stop)
@@ -146,7 +152,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                          aggregator_id=args.id, worker_id=f"{args.id}-worker" if args.id else None,
                          worker=args.worker, mode=args.mode, connect=args.connect, listen=args.listen,
                          config_file=args.zenoh_config, queue_size=args.queue_size, on_full=args.on_full,
-                         opener=opener)
+                         opener=opener, catalogue=args.catalogue, model_dir=args.model_dir)
     try:
         pipe.start()
         print(f"up: aggregator {pipe.aggregator.ident} + {pipe.describe()}, archive {args.archive}, model "
@@ -333,10 +339,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--close-on-exit", action="store_true",
                        help="close open episodes (reason shutdown) on stop; by default they stay open in the "
                             "archive and the next start resumes them")
-        add_rule_args(p)
+        add_catalogue_arg(p)
+        p.defer(add_rule_args)  # type: ignore[attr-defined]  # cli.Parser: imports the aggregator only when used
         add_bus_args(p)
         if name == "up":
             _add_scorer_args(p)
+            add_model_dir_arg(p)
             p.add_argument("--worker", choices=("auto", "process", "thread"), default="auto",
                            help="where the scoring worker runs: its own process connected over a private Unix "
                                 "socket (auto: unless --zenoh-config gives this process's identity), or a "
@@ -359,6 +367,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", help="worker id (default from the pid)")
     p.add_argument("--max-batch", type=positive_int, default=32,
                    help="most episodes scored in one onnxruntime run (32)")
+    add_catalogue_arg(p, worker=True)
+    add_model_dir_arg(p)
     _add_scorer_args(p)
     add_bus_args(p)
     p.set_defaults(run=cmd_worker)
@@ -388,6 +398,24 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seconds to wait for subscribers before and after (1)")
     add_bus_args(p)
     p.set_defaults(run=cmd_simulate)
+
+
+def add_catalogue_arg(p: argparse.ArgumentParser, worker: bool = False) -> None:
+    """`--catalogue URL` (default: the SQLite catalogue in the archive root)."""
+    what = ("its score records go into it too and catch-up asks it for unscored episodes" if worker else
+            "closed episodes, announcements and scores are indexed in it")
+    p.add_argument("--catalogue", type=catalogue_url, metavar="URL",
+                   help=f"episode catalogue: postgresql://USER@HOST/DB, sqlite:///FILE or 'none' (default: "
+                        f"catalogue.sqlite in the archive root); {what}; a catalogue failure is logged and "
+                        "counted, never stops the service")
+
+
+def add_model_dir_arg(p: argparse.ArgumentParser) -> None:
+    """`--model-dir DIR`: hot swap of the worker's model."""
+    p.add_argument("--model-dir", metavar="DIR",
+                   help="watch this directory for new or changed SN26 .onnx models (polled every second) and "
+                        "switch to a new model id without a restart, then score its backlog beside the old "
+                        "scores; a broken file is reported and the current model keeps scoring")
 
 
 def _add_scorer_args(p: argparse.ArgumentParser) -> None:

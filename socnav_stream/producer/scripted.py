@@ -33,6 +33,7 @@ class Planned:
     episode: str
     times: list[float] = field(default_factory=list)
     ended: bool = False
+    ended_at: float = 0.0  # time.monotonic() when the end was sent
 
 
 class ScriptedRobot:
@@ -73,15 +74,17 @@ class ScriptedRobot:
         self._in_episode += 1
         if self._in_episode >= self.ticks:
             p.end("goal reached", t=t)
-            ep.ended = True
+            ep.ended, ep.ended_at = True, time.monotonic()
             self._in_episode = 0
 
-    def finish(self) -> None:
-        """End the open episode (if any) now."""
+    def finish(self, min_ticks: int = 5) -> None:
+        """End the open episode (if any), after at least `min_ticks` samples (a 1-frame episode is refused)."""
+        while 0 < self._in_episode < min_ticks:
+            self.tick()
         if self._in_episode and self.episodes:
             t = round((self.k - 1) * self.dt, 6)
             self.producer.end("goal reached", t=t)
-            self.episodes[-1].ended = True
+            self.episodes[-1].ended, self.episodes[-1].ended_at = True, time.monotonic()
             self._in_episode = 0
 
 

@@ -1,5 +1,5 @@
 """The live Foxglove view of a fleet, bus-free: a Foxglove WebSocket server (the `foxglove-sdk` package's)
-fed with samples, for `socnav view` (whose `ViewService` in `cli._render` is the `bus.BusService` around it).
+fed with samples, for `socnav view` (whose `ViewService` in `cli._view` is the `bus.BusService` around it).
 
 `FoxgloveView.handle(key, payload, rx_ns)` takes every `socnav/...` sample into a `live.LiveScene`;
 `publish()` (call it `rate` times a second) logs what changed to the server's JSON channels `/scene`

@@ -4,6 +4,8 @@
     socnav/<fleet>/<robot>/episodes/<episode>/closed                  aggregator announcement
     socnav/<fleet>/<robot>/episodes/<episode>/score                   worker result
     socnav/<fleet>/<robot>/episodes/<episode>/trajectory              aggregator queryable
+    socnav/<fleet>/<robot>/episodes/<episode>/frames                  open episode's new frames (aggregator)
+    socnav/<fleet>/<robot>/episodes/<episode>/provisional             provisional score of an open episode
     socnav/<fleet>/<robot>/errors                                     rejected samples
     socnav/@svc/errors                                                rejections whose ids are unusable
     socnav/@svc/<role>/<id>/status                                    periodic service status
@@ -80,6 +82,14 @@ def trajectory(fleet: str, robot: str, episode: str) -> str:
     return episode_key(fleet, robot, episode, "trajectory")
 
 
+def frames(fleet: str, robot: str, episode: str) -> str:
+    return episode_key(fleet, robot, episode, "frames")
+
+
+def provisional(fleet: str, robot: str, episode: str) -> str:
+    return episode_key(fleet, robot, episode, "provisional")
+
+
 def errors(fleet: str, robot: str) -> str:
     return f"{ROOT}/{fleet}/{robot}/errors"
 
@@ -97,6 +107,8 @@ def alive(role: str, *ids: str) -> str:
 
 ALL_CLOSED = f"{ROOT}/*/*/episodes/*/closed"
 ALL_SCORES = f"{ROOT}/*/*/episodes/*/score"
+ALL_FRAMES = f"{ROOT}/*/*/episodes/*/frames"
+ALL_PROVISIONAL = f"{ROOT}/*/*/episodes/*/provisional"
 ALL_ERRORS = f"{ROOT}/*/*/errors"
 ALL_STATUS = f"{ROOT}/@svc/*/*/status"
 
@@ -107,8 +119,11 @@ class ParsedKey:
 
     fleet: str
     robot: str
-    kind: str  # one of STREAMS, "closed", "score", "trajectory", "errors", or "" if unknown
+    kind: str  # one of STREAMS, "closed", "score", "trajectory", "frames", "provisional", "errors", or ""
     episode: str | None = None
+
+
+_LEAVES = ("closed", "score", "trajectory", "frames", "provisional")
 
 
 def parse(key: str) -> ParsedKey | None:
@@ -119,5 +134,5 @@ def parse(key: str) -> ParsedKey | None:
     if len(parts) == 4:
         return ParsedKey(fleet, robot, parts[3] if parts[3] in (*STREAMS, "errors") else "")
     if len(parts) == 6 and parts[3] == "episodes":
-        return ParsedKey(fleet, robot, parts[5] if parts[5] in ("closed", "score", "trajectory") else "", parts[4])
+        return ParsedKey(fleet, robot, parts[5] if parts[5] in _LEAVES else "", parts[4])
     return ParsedKey(fleet, robot, "")

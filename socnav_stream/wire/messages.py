@@ -174,9 +174,28 @@ class ScoreResult(_Wire):
     scored_at: float = 0.0
     worker: str = ""
     timings_ms: dict[str, float] = Field(default_factory=dict)
+    provisional: bool = False  # True: a score of an open episode so far (never recorded as its score)
+    frames: int = 0  # provisional: raw frames of the episode it covers
 
     def identity(self) -> tuple[str, str, str, str]:
         return (self.fleet, self.robot, self.episode, self.model_id)
+
+
+class EpisodeFrames(_Wire):
+    """Frames of an open episode, final (older than the reorder window), for provisional scoring: frames
+    `start`..`start + len(sequence) - 1` of the trajectory in the dataset frame format, with the current walls
+    and context. Published by the aggregator on `.../episodes/<episode>/frames` every provisional interval."""
+
+    fleet: str
+    robot: str
+    episode: str
+    start: int = Field(ge=0)
+    sequence: list[dict[str, Any]]
+    walls: list[list[float]] = Field(default_factory=list)
+    context: str | None = None
+    context_values: list[float] | None = None
+    aggregator: str = ""
+    sent_at: float = 0.0  # aggregator wall clock
 
 
 class ErrorRecord(_Wire):
@@ -186,7 +205,7 @@ class ErrorRecord(_Wire):
     robot: str | None = None
     key: str
     kind: Literal["invalid", "oversize", "rate-limit", "queue-full", "late", "bad-key", "scoring", "internal",
-                  "lost", "clock", "budget", "episode-rejected", "suppressed", "queue-dropped"]
+                  "lost", "clock", "budget", "episode-rejected", "suppressed", "queue-dropped", "model"]
     field: str = ""
     reason: str
     sample_t: float | None = None
@@ -205,6 +224,7 @@ class ServiceStatus(_Wire):
     lag_s: float | None = None
     shard: str | None = None
     keys: str | None = None
+    model: str | None = None  # a worker's active model id
 
 
 STREAM_MODELS: dict[str, type[_Wire]] = {
@@ -225,6 +245,7 @@ ALL_MESSAGES: dict[str, type[BaseModel]] = {
     "episode-control": EpisodeControl,
     "episode-closed": EpisodeClosed,
     "score-result": ScoreResult,
+    "episode-frames": EpisodeFrames,
     "error-record": ErrorRecord,
     "service-status": ServiceStatus,
 }

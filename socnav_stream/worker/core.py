@@ -18,7 +18,16 @@
   result, so a re-announcement retries. An invalid trajectory or a context that cannot be resolved is a
   final failure: a result with ``score: null`` and `error` (not counted as scored).
 * **Catch-up**: `catch_up()` queues archived episodes of this worker without a record for its model
-  (idempotent; the service calls it at start and then periodically).
+  (idempotent; the service calls it at start and then periodically). With a catalogue it asks
+  `catalogue.unscored(model_id)` instead of walking the whole archive (the archive's score records are
+  still checked before anything is scored).
+* **Model switch** (`switch(scorer)`, hot swap): between batches; from then on every result is by the new
+  model id, and the remembered results of the old one are forgotten, so the new model's backlog (archived
+  episodes without a result by the new id, old scores kept beside) is caught up, once per (episode, model
+  id). Rule for re-announcements: an episode counts as *done* for the aggregator once it has a result by
+  any model id; an episode scored only by the previous model is therefore never re-announced because of a
+  switch: its new-model score comes from this catch-up, not from announcements.
+* **Catalogue**: every result this worker records in its archive also goes to the catalogue sink (if any).
 """
 
 from __future__ import annotations
@@ -26,12 +35,15 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
+
 from socnav_stream.archive import EpisodeRef, ScoreStore
 from socnav_stream.errors import ContextError, InvalidId, SocnavError, UnknownContextError, UnreadableFileError
+from socnav_stream.features.fast import parse_episode
 from socnav_stream.sn26.scorer import Scorer
 from socnav_stream.spec.reading import parse_json_bytes, parse_trajectory
 from socnav_stream.wire import keys
@@ -53,10 +65,35 @@ class _Job:
     since: float = 0.0  # monotonic time it was queued or remembered
     raw: bytes | None = None  # a remembered announcement of another worker, undecoded (None: too big to keep)
     ref: EpisodeRef | None = None
+    inline: bytes | None = None  # the announcement's inline trajectory, as JSON bytes (fast reader)
 
     @property
     def size(self) -> int:
         return len(self.raw) if self.raw is not None else 0
+
+
+class _Inline(msgspec.Struct):
+    trajectory: msgspec.Raw = msgspec.Raw(b"null")
+
+
+_SPLIT = msgspec.json.Decoder(_Inline)
+
+
+def split_inline(payload: bytes) -> tuple[bytes, bytes | None]:
+    """Cut an announcement's inline trajectory out without parsing it.
+
+    Returns (the announcement with `"trajectory": null`, the trajectory's JSON bytes or None). The header
+    is then validated by the wire model, and the trajectory goes straight to the bytes → arrays reader,
+    so no pydantic object is built per frame. Anything unusual returns the payload unchanged.
+    """
+    try:
+        data = bytes(_SPLIT.decode(payload).trajectory)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return payload, None  # malformed: the wire model's decode says why
+    at = payload.find(data)
+    if data == b"null" or at < 0 or payload.find(data, at + 1) >= 0:
+        return payload, None
+    return payload[:at] + b"null" + payload[at + len(data):], data
 
 
 class _Unavailable(SocnavError):
@@ -95,6 +132,9 @@ class ScoringCore:
     pending_limit, pending_bytes: bounds on remembered episodes of other workers (count; inline bytes kept).
     pending_ttl: seconds such an episode is remembered.
     catch_up_min_age: catch-up skips episodes whose trajectory file is younger (their announcement is due).
+    catalogue: optional `catalogue.sink.CatalogueSink`: results are recorded in it, catch-up reads it.
+    catch_up_limit: most catalogue rows read per catch-up (`more_to_catch_up` tells when the limit was hit
+        and something was found: then the service scans again as soon as the backlog is scored).
     """
 
     def __init__(self, scorer: Scorer, publish: Callable[[str, bytes], Any], *, ident: str,
@@ -102,7 +142,8 @@ class ScoringCore:
                  assign: Assignment | None = None, wanted: Callable[[str, str, str], bool] | None = None,
                  clock: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic,
                  max_batch: int = 32, remember: int = 10000, pending_limit: int = 10000,
-                 pending_bytes: int = 64 << 20, pending_ttl: float = 600.0, catch_up_min_age: float = 2.0) -> None:
+                 pending_bytes: int = 64 << 20, pending_ttl: float = 600.0, catch_up_min_age: float = 2.0,
+                 catalogue: Any = None, catch_up_limit: int = 200) -> None:
         self.scorer = scorer
         self.model_id = keys.check_id(scorer.info.model_id, "model id")
         self.publish = publish
@@ -121,6 +162,10 @@ class ScoringCore:
         self.pending_bytes = pending_bytes
         self.pending_ttl = pending_ttl
         self.catch_up_min_age = catch_up_min_age
+        self.catalogue = catalogue
+        self.catch_up_limit = catch_up_limit
+        self.more_to_catch_up = False
+        self._rows_read = 0
         self.queue: deque[_Job] = deque()  # mine, to score now (announced, taken over)
         self.backlog: deque[_Job] = deque()  # mine, from catch-up: scored after `queue`, a few batches a call
         self.deferred: deque[_Job] = deque()  # mine, held until the join grace is over
@@ -132,7 +177,7 @@ class ScoringCore:
         self.last_lag: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
             ("scored", "failed", "unavailable", "duplicates", "republished", "other_shard", "caught_up",
-             "taken_over", "scored_elsewhere", "malformed", "pending_dropped"), 0)
+             "taken_over", "scored_elsewhere", "malformed", "pending_dropped", "model_switches"), 0)
         self._last_warning = 0.0
 
     # ------------------------------------------------------------------ inputs
@@ -156,21 +201,25 @@ class ScoringCore:
             if self.assign.failover:
                 self._remember_pending(_Job(eid, None, "announce", owner, self.monotonic(), raw=payload))
             return "other"
-        msg = self._decode(key, eid, payload)
-        if msg is None:
+        decoded = self._decode(key, eid, payload)
+        if decoded is None:
             return "malformed"
-        return self._enqueue(_Job(eid, msg, "announce", owner, self.monotonic()))
+        return self._enqueue(_Job(eid, decoded[0], "announce", owner, self.monotonic(), inline=decoded[1]))
 
-    def _decode(self, key: str, eid: EpisodeId, payload: bytes) -> EpisodeClosed | None:
+    def _decode(self, key: str, eid: EpisodeId, payload: bytes) -> tuple[EpisodeClosed, bytes | None] | None:
         try:
-            msg = decode(EpisodeClosed, payload, ANNOUNCEMENT_MAX_BYTES)
+            if len(payload) > ANNOUNCEMENT_MAX_BYTES:
+                raise Rejection("", f"announcement of {len(payload)} bytes exceeds {ANNOUNCEMENT_MAX_BYTES}",
+                                "oversize")
+            head, inline = split_inline(payload)
+            msg = decode(EpisodeClosed, head, ANNOUNCEMENT_MAX_BYTES)
             if (msg.fleet, msg.robot, msg.episode) != eid:
                 raise Rejection("episode", f"the body names {msg.fleet}/{msg.robot}/{msg.episode}, the key "
                                            f"{'/'.join(eid)}", "bad-key")
         except Rejection as exc:
             self._malformed(key, exc)
             return None
-        return msg
+        return msg, inline
 
     def _malformed(self, key: str, exc: Exception) -> str:
         self.counters["malformed"] += 1
@@ -217,10 +266,11 @@ class ScoringCore:
             if self._duplicate(eid, republish=False):
                 continue
             if job.raw is not None:
-                job.msg = self._decode(keys.closed(*eid), eid, job.raw)
+                decoded = self._decode(keys.closed(*eid), eid, job.raw)
                 job.raw = None
-                if job.msg is None:
+                if decoded is None:
                     continue
+                job.msg, job.inline = decoded
             job.source, job.owner = "takeover", owner
             self._enqueue(job)
             taken += 1
@@ -235,7 +285,7 @@ class ScoringCore:
             return 0
         now = self.clock()
         found = 0
-        for ref in self.layout.iter_closed():
+        for ref in self._candidates():
             eid = (ref.fleet, ref.robot, ref.episode)
             if ref in self._archived or eid in self.done or eid in self._queued or not self.wanted(*eid):
                 continue
@@ -253,7 +303,43 @@ class ScoringCore:
             if self._enqueue(_Job(eid, None, "catch-up", self.ident, self.monotonic(), ref=ref)) != "duplicate":
                 found += 1
         self.counters["caught_up"] += found
+        self.more_to_catch_up = found > 0 and self._rows_read >= self.catch_up_limit
         return found
+
+    def _candidates(self) -> Iterator[EpisodeRef]:
+        """Archived episodes that may lack a result by this model: from the catalogue when there is one
+        (rows of this archive only), else every closed episode of the archive."""
+        assert self.layout is not None
+        rows = self.catalogue.unscored(self.model_id, limit=self.catch_up_limit) if self.catalogue else None
+        self._rows_read = len(rows) if rows is not None else 0
+        if rows is None:
+            yield from self.layout.iter_closed()
+            return
+        root = str(self.layout.root.resolve())
+        for row in rows:
+            if row.archive_root and row.archive_root != root:
+                continue
+            try:
+                ref = self.layout.ref(row.fleet, row.robot, row.day, row.episode) if row.day else \
+                    self.layout.find(row.fleet, row.robot, row.episode)
+            except (SocnavError, ValueError):
+                continue
+            if ref is not None:
+                yield ref
+
+    def switch(self, scorer: Scorer) -> str:
+        """Score with `scorer` from now on (call between batches); returns the previous model id.
+
+        Jobs not scored yet stay queued (they get the new model); results remembered for the old model are
+        forgotten, so duplicates are judged per (episode, new model id) from now on."""
+        model_id = keys.check_id(scorer.info.model_id, "model id")
+        old = self.model_id
+        self.scorer, self.model_id = scorer, model_id
+        self.done.clear()
+        self._archived.clear()
+        self.counters["model_switches"] += 1
+        log.info("%s: switched model %s -> %s", self.ident, old, model_id)
+        return old
 
     def expire(self) -> None:
         """Forget remembered episodes of other workers older than `pending_ttl`."""
@@ -366,13 +452,16 @@ class ScoringCore:
         return 1
 
     def _record(self, job: _Job, out: ScoreResult) -> None:
+        record = out.model_dump(mode="json", exclude_none=True)
+        if self.catalogue is not None:
+            self.catalogue.score(record)
         if self.scores is None:
             return
         ref = job.ref or self._find(job.eid)
         if ref is None:
             return
         try:
-            self.scores.record(ref, out.model_dump(mode="json", exclude_none=True))
+            self.scores.record(ref, record)
             self._archived.add(ref)
         except (OSError, SocnavError) as exc:
             self._warn(f"could not record the score of {ref.name} in the archive: {exc}")
@@ -381,6 +470,8 @@ class ScoringCore:
 
     def _trajectory(self, job: _Job) -> Any:
         msg = job.msg
+        if job.inline is not None:
+            return parse_episode(job.inline, "/".join(job.eid))  # bytes → arrays, no per-frame objects
         if msg is not None and msg.trajectory is not None:
             return self._parse(msg.trajectory, copy=False)  # the dict is ours: no copy
         raw = self._from_archive(job)

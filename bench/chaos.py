@@ -1,0 +1,184 @@
+"""Benchmark: the chaos scenarios of tests/test_chaos.py at a larger scale (run as `python bench/chaos.py`).
+
+Real processes on 127.0.0.1: a router, an aggregator and a worker (`socnav ... --connect`), scripted
+robots (`producer.scripted`, 20 Hz, 40-sample episodes, `zenoh.ext` advanced publishers with the default
+30 s cache) in this process on one client session. Scenario "aggregator kills": `--kills` SIGTERM / kill -9
+of the aggregator (alternating, random moments 0.5-3 s apart), each restarted at once. Scenario "router
+outages": `--outages` router kill -9 with outages cycling through 1, 3 and 7 s. Then the robots end their
+episodes and everything is awaited; the table compares what was sent with the archive and the scores:
+sent, archived, lost (reported), lost (silent, must be 0), episodes lost / split / merged (0), scored twice
+(0), unscored, and time to score (end sent -> score received; median and max; the max is the time to score
+after recovery).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+BENCH = Path(__file__).resolve().parent
+for p in (BENCH, BENCH.parent):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+from _common import free_port, table  # noqa: E402
+
+from socnav_stream.bus import open_session  # noqa: E402
+from socnav_stream.producer import Producer  # noqa: E402
+from socnav_stream.producer.scripted import Runner, ScriptedRobot, check_archive  # noqa: E402
+from socnav_stream.testing import wait_until  # noqa: E402
+from socnav_stream.wire import keys  # noqa: E402
+
+CLI = [sys.executable, "-m", "socnav_stream.cli"]
+
+
+def spawn(*args: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([*CLI, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def kill(proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, sig)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+
+
+def listening(port: int) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+class Cluster:
+    """Router, aggregator and worker processes, and a watching session collecting scores."""
+
+    def __init__(self, root: Path, agg_args: list[str]) -> None:
+        self.port = free_port()
+        self.ep = f"tcp/127.0.0.1:{self.port}"
+        self.archive = root / "archive"
+        self.agg_args = agg_args
+        self.router = self.start_router()
+        self.watch = open_session(mode="client", connect=[self.ep])
+        self.scores: list[dict[str, Any]] = []
+        self.score_at: dict[tuple[str, str, str], float] = {}
+        self.watch.declare_subscriber(keys.ALL_SCORES, self._on_score)
+        self.worker = spawn("worker", "--connect", self.ep, "--id", "w-bench")
+        self.aggregator = self.start_aggregator()
+        wait_until(lambda: self.alive("worker", "w-bench"), 60, message="the worker")
+
+    def _on_score(self, sample: Any) -> None:
+        s = json.loads(sample.payload.to_bytes())
+        self.scores.append(s)
+        self.score_at.setdefault((s["fleet"], s["robot"], s["episode"]), time.monotonic())
+
+    def alive(self, role: str, ident: str) -> bool:
+        return any(r.ok is not None for r in self.watch.liveliness().get(keys.alive(role, ident), timeout=1.0))
+
+    def start_router(self) -> subprocess.Popen[bytes]:
+        proc = spawn("router", "--listen", self.ep)
+        wait_until(lambda: listening(self.port), 30, message="the router")
+        return proc
+
+    def start_aggregator(self) -> subprocess.Popen[bytes]:
+        proc = spawn("aggregator", "--archive", str(self.archive), "--connect", self.ep, "--id", "agg-bench",
+                     "--flush-interval", "0.5", *self.agg_args)
+        wait_until(lambda: self.alive("aggregator", "agg-bench"), 60, message="the aggregator")
+        return proc
+
+    def close(self) -> None:
+        kill(self.aggregator)
+        kill(self.worker)
+        self.watch.close()
+        kill(self.router)
+
+
+def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[Any, list[float], float]:
+    rng = random.Random(args.seed)
+    with tempfile.TemporaryDirectory(prefix="socnav-chaos-") as tmp:
+        c = Cluster(Path(tmp), agg_args)
+        session = open_session(mode="client", connect=[c.ep])
+        fleet = f"chaos-{scenario.split()[0]}"
+        robots = [ScriptedRobot(Producer(session, fleet, f"r{i:03d}"), ticks=40) for i in range(args.robots)]
+        runner = Runner(robots, rate=20.0).start()
+        t0 = time.monotonic()
+        try:
+            time.sleep(2.0)
+            if scenario == "aggregator kills":
+                for k in range(args.kills):
+                    time.sleep(rng.uniform(0.5, 3.0))
+                    kill(c.aggregator, signal.SIGKILL if k % 2 else signal.SIGTERM)
+                    c.aggregator = c.start_aggregator()
+            else:
+                for k in range(args.outages):
+                    time.sleep(rng.uniform(1.0, 3.0))
+                    kill(c.router, signal.SIGKILL)
+                    time.sleep((1, 3, 7)[k % 3])
+                    c.router = c.start_router()
+                    wait_until(lambda: c.alive("aggregator", "agg-bench"), 60, message="aggregator reconnected")
+            time.sleep(2.0)
+        finally:
+            runner.stop()
+        want = {(fleet, e.robot, e.episode) for r in robots for e in r.episodes if e.ended}
+        try:
+            wait_until(lambda: want <= set(c.score_at), args.settle, interval=0.5)
+        except AssertionError:
+            print(f"{scenario}: {len(want - set(c.score_at))} episode(s) not scored within {args.settle:g} s")
+        elapsed = time.monotonic() - t0
+        rep = check_archive(c.archive, fleet, robots, c.scores)
+        ended = {(fleet, e.robot, e.episode): e.ended_at for r in robots for e in r.episodes if e.ended}
+        delays = [c.score_at[k] - t for k, t in ended.items() if k in c.score_at]
+        session.close()
+        c.close()
+    return rep, delays, elapsed
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", type=int, default=50)
+    parser.add_argument("--kills", type=int, default=20)
+    parser.add_argument("--outages", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=9)
+    parser.add_argument("--settle", type=float, default=180.0, help="longest wait for the last scores (s)")
+    parser.add_argument("--only", choices=("kills", "outages"), help="run one scenario")
+    parser.add_argument("--aggregator-arg", action="append", default=[], metavar="ARG",
+                        help="extra aggregator option (repeatable), e.g. --aggregator-arg=--lost-grace=30")
+    args = parser.parse_args()
+    scenarios = [s for s in ("aggregator kills", "router outages")
+                 if args.only is None or s.endswith(args.only)]
+    rows = []
+    for scenario in scenarios:
+        rep, delays, elapsed = run(scenario, args, args.aggregator_arg)
+        n = args.kills if scenario == "aggregator kills" else args.outages
+        rows.append((f"{scenario} ({n})", rep.sent, rep.archived, rep.lost_reported, rep.lost_silent,
+                     rep.episodes_sent, rep.episodes_lost, rep.split, rep.merged, rep.scored_twice, rep.unscored,
+                     f"{statistics.median(delays):.1f}" if delays else "-", f"{max(delays):.1f}" if delays else "-",
+                     f"{elapsed:.0f}"))
+        for line in rep.problems[:10]:
+            print(f"  {scenario}: {line}")
+    print(f"{args.robots} robots at 20 Hz (robot + humans), 40-sample episodes, aggregator options "
+          f"{args.aggregator_arg or 'default'}")
+    print(table(("scenario", "sent", "archived", "lost (reported)", "lost (silent)", "episodes", "episodes lost",
+                 "split", "merged", "scored twice", "unscored", "time to score median (s)", "max (s)", "wall (s)"),
+                rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
