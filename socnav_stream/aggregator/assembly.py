@@ -191,14 +191,28 @@ class EpisodeBuilder:
         return self.tasks.items[-1] if len(self.tasks) else self.first_task
 
     def frames(self) -> list[dict[str, Any]]:
+        """Every frame of the episode (one per robot sample time, the rules in the module docstring)."""
+        return self.frames_from(0, float("inf"), DEFAULT_SHAPE.model_dump())[0]
+
+    def frames_from(self, start: int, cutoff: float, shape: dict[str, Any]) -> tuple[list[dict[str, Any]], int,
+                                                                                      dict[str, Any]]:
+        """The frames of robot samples `start`, ... with t < `cutoff`.
+
+        start: index of the first robot sample; cutoff: producer time the frames stay below; shape: the robot
+        shape in force before `start`. Returns (frames, index of the next sample, shape in force after them),
+        so a caller can build the frames in pieces (provisional deltas) exactly as `frames()` builds them.
+        """
         out: list[dict[str, Any]] = []
         times, items = self.robot_samples.times, self.robot_samples.items
-        shape = DEFAULT_SHAPE.model_dump()
-        for k, (t, r) in enumerate(zip(times, items, strict=True)):
-            x, y, angle, vx, vy, va, r_shape, drive = r
+        n = len(times)
+        k = start
+        while k < n and times[k] < cutoff:
+            t = times[k]
+            x, y, angle, vx, vy, va, r_shape, drive = items[k]
             if r_shape is not None:
                 shape = r_shape
-            if k + 1 < len(times) and times[k + 1] == t:
+            k += 1
+            if k < n and times[k] == t:
                 continue  # same timestamp: keep the sample received last
             task = self.tasks.latest_at(t) or self.first_task
             goal: dict[str, Any]
@@ -217,7 +231,7 @@ class EpisodeBuilder:
                         "shape": {"type": st, "width": w, "length": ln}}
                        for i, kind, ox, oy, oa, st, w, ln in self._held(self.objects, t)]
             out.append({"timestamp": t, "robot": robot, "goal": goal, "people": people, "objects": objects})
-        return out
+        return out, k, shape
 
     def _held(self, series: _Series, t: float) -> tuple[Any, ...]:
         t_s = series.time_at(t)

@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from socnav_stream.aggregator.assembly import DEFAULT_SHAPE, EpisodeBuilder, _person
+from socnav_stream.aggregator.assembly import DEFAULT_SHAPE, EpisodeBuilder
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import encode
 from socnav_stream.wire.messages import EpisodeFrames
@@ -98,36 +98,5 @@ class ProvisionalFeed:
     @staticmethod
     def frames(b: EpisodeBuilder, feed: _Feed, cutoff: float) -> list[dict[str, Any]]:
         """The frames of robot samples from `feed.pos` with t < cutoff, as `EpisodeBuilder.frames()` makes them."""
-        times, items = b.robot_samples.times, b.robot_samples.items
-        out: list[dict[str, Any]] = []
-        k = feed.pos
-        shape = feed.shape
-        n = len(times)
-        while k < n and times[k] < cutoff:
-            t = times[k]
-            x, y, angle, vx, vy, va, r_shape, drive = items[k]
-            if r_shape is not None:
-                shape = r_shape
-            if k + 1 < n and times[k + 1] == t:
-                k += 1
-                continue  # same timestamp: keep the sample received last
-            task = b.tasks.latest_at(t) or b.first_task
-            if task is None:
-                goal = {"type": "go-to", "human": None, "x": x, "y": y, "angle": angle,
-                        "pos_threshold": 0.0, "angle_threshold": 0.0}
-            else:
-                goal = {"type": task.type, "human": task.human, "x": task.x, "y": task.y, "angle": task.angle,
-                        "pos_threshold": task.pos_threshold, "angle_threshold": task.angle_threshold}
-            robot = {"x": x, "y": y, "angle": angle, "speed_x": vx, "speed_y": vy, "speed_a": va,
-                     "shape": dict(shape)}
-            if drive:
-                robot["drive"] = drive
-            people = [_person(p) for p in b._held(b.humans, t)]
-            objects = [{"id": i, "type": kind, "x": ox, "y": oy, "angle": oa,
-                        "shape": {"type": st, "width": w, "length": ln}}
-                       for i, kind, ox, oy, oa, st, w, ln in b._held(b.objects, t)]
-            out.append({"timestamp": t, "robot": robot, "goal": goal, "people": people, "objects": objects})
-            k += 1
-        feed.pos = k
-        feed.shape = shape
+        out, feed.pos, feed.shape = b.frames_from(feed.pos, cutoff, feed.shape)
         return out
