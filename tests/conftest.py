@@ -132,3 +132,16 @@ def stop_proc(proc, sig=None) -> str:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(10)
     return proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """A throwaway PostgreSQL server for the whole session (tests/pg.py); its URL. Missing PostgreSQL is a
+    failure, never a skip."""
+    from pg import postgres_server
+
+    try:
+        with postgres_server() as url:
+            yield url
+    except RuntimeError as exc:  # missing PostgreSQL is a failure, never a skip
+        pytest.fail(f"PostgreSQL test server unavailable: {exc}")

@@ -11,14 +11,12 @@ import json
 import multiprocessing
 import os
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
 import sqlalchemy as sa
-from pg import postgres_server
 
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
 from socnav_stream.archive import EpisodeWriter, Layout, ScoreStore
@@ -37,15 +35,6 @@ MODEL_A, MODEL_B = "sn26-demo-a", "sn26-demo-b"
 
 
 # ---------------------------------------------------------------- fixtures
-
-@pytest.fixture(scope="session")
-def pg_server() -> Iterator[str]:
-    try:
-        with postgres_server() as url:
-            yield url
-    except RuntimeError as exc:  # missing PostgreSQL is a failure, never a skip
-        pytest.fail(f"PostgreSQL test server unavailable: {exc}")
-
 
 _db_counter = [0]
 

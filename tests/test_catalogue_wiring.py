@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 import sqlalchemy as sa
 from conftest import free_port
-from pg import postgres_server
 from ratekit import build_archive, write_episode
 
 from socnav_stream.aggregator.service import AggregatorService
@@ -93,29 +91,20 @@ def test_aggregator_indexes_closed_announced_and_scored_episodes(tmp_path: Path,
     assert agg.counters["catalogue_errors"] == 0 and agg.counters["catalogue_written"] > 0
 
 
-@pytest.fixture(scope="module")
-def pg_url() -> Iterator[str]:
-    try:
-        with postgres_server() as url:
-            yield url
-    except RuntimeError as exc:  # missing PostgreSQL is a failure, never a skip
-        pytest.fail(f"PostgreSQL test server unavailable: {exc}")
-
-
-def test_aggregator_and_worker_share_a_postgresql_catalogue(tmp_path: Path, bus_pair: Any, pg_url: str) -> None:
+def test_aggregator_and_worker_share_a_postgresql_catalogue(tmp_path: Path, bus_pair: Any, pg_server: str) -> None:
     services, robots = bus_pair
     archive = tmp_path / "archive"
     kx = [f"socnav/{FLEET}/**"]
     scorer = Scorer(context_table=demo_table())
-    agg = AggregatorService(services, archive, key_exprs=kx, ident="pg-agg", catalogue=pg_url).start()
-    worker = WorkerService(services, scorer, key_exprs=kx, archive=archive, ident="pg-worker", catalogue=pg_url,
+    agg = AggregatorService(services, archive, key_exprs=kx, ident="pg-agg", catalogue=pg_server).start()
+    worker = WorkerService(services, scorer, key_exprs=kx, archive=archive, ident="pg-worker", catalogue=pg_server,
                            join_grace=0.0).start()
     try:
         _simulate(robots, 90.0)
         agg.close_open("test stopped").wait(30)
 
         def all_scored() -> dict[str, Any] | None:
-            with Catalogue.open(pg_url, archive_root=archive) as cat:
+            with Catalogue.open(pg_server, archive_root=archive) as cat:
                 rows = {r.episode: r for r in cat.query(fleet=FLEET)}
             archived = {ref.episode for ref in Layout(archive).iter_closed()}
             ok = len(archived) >= 2 and set(rows) == archived and all(

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from pg import postgres_server
 from ratekit import SMALL_DESIGN, build_archive, rater_files
 
 from socnav_stream.archive import Layout, ScoreStore
@@ -32,15 +31,6 @@ with warnings.catch_warnings():  # starlette's TestClient warns that it prefers 
     from starlette.testclient import TestClient
 
 MODEL_A, MODEL_B = "model-a", "model-b"
-
-
-@pytest.fixture(scope="module")
-def pg_server() -> Iterator[str]:
-    try:
-        with postgres_server() as url:
-            yield url
-    except RuntimeError as exc:  # missing PostgreSQL is a failure, never a skip
-        pytest.fail(f"PostgreSQL test server unavailable: {exc}")
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
