@@ -51,6 +51,7 @@ STEP_S, STEP_S_QUICK = 5.0, 2.0
 RSS_EPISODES, RSS_SAMPLES = 100, 600
 DELIVERED_MIN, OFFERED_MIN, DRAIN_MAX_S = 0.999, 0.99, 1.0
 _RUNS = itertools.count()
+HOLD_S = 3.0  # bus.advanced.CausalOrder's default hold
 TICK_TARGET = 2048  # bytes of open-episode memory per 10 Hz tick with 5 people (issue 11)
 RATIO_TARGET = 50.0
 ROBOT_FMT = ('{"v":1,"t":%.4f,"seq":%d,"x":%.4f,"y":%.4f,"angle":%.4f,"speed_x":0.5,"speed_y":0.0,'
@@ -204,6 +205,34 @@ def run_raw(session: Any, pub: Publisher, names: list[str], rate: float | None, 
             "drain": max(0.0, t_last - t_end), "depth": 0}
 
 
+def run_raw_fast(session: Any, pub: Publisher, names: list[str], rate: float | None,
+                 duration: float) -> dict[str, Any] | None:
+    """Like `run_raw`, validating with the aggregator's own decoder (`wire.codec.decode_stream`: the compiled
+    shortcut, pydantic on any refusal); None if this code has no such decoder."""
+    from socnav_stream.wire import codec
+
+    fast = getattr(codec, "decode_stream", None)
+    if fast is None:
+        return None
+    counts = {"ok": 0, "bad": 0}
+
+    def on_sample(sample: Any) -> None:
+        try:
+            fast("robot", sample.payload.to_bytes())
+            counts["ok"] += 1
+        except Exception:
+            counts["bad"] += 1
+
+    sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", on_sample)
+    time.sleep(0.5)
+    sent, elapsed = pub.call("run", names, rate, duration, False)
+    t_end = time.perf_counter()
+    _, t_last = wait_count(lambda: counts["ok"] + counts["bad"], sent)
+    sub.undeclare()
+    return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"], "dropped": 0,
+            "drain": max(0.0, t_last - t_end), "depth": 0}
+
+
 def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
     """Like `run_raw`, but with the aggregator service's hand-off: the callback only enqueues what
     `AggregatorService._on_sample` enqueues, and one thread dequeues and validates (no archive, no assembly)."""
@@ -282,7 +311,8 @@ def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float |
 
         sent, elapsed = pub.call("run", names, rate, duration, False)
         t_end = time.perf_counter()
-        _, t_last = wait_count(lambda: processed() + c["queue_dropped"] - base_drop, sent)
+        # samples behind a gap left by a queue drop wait up to CausalOrder.hold (3 s) for a recovery: wait longer
+        _, t_last = wait_count(lambda: processed() + c["queue_dropped"] - base_drop, sent, stall_s=1.5 + HOLD_S)
         stop.set()
         watcher.join()
         result = {"sent": sent, "elapsed": elapsed, "received": processed(), "bad": c["rejected"],
@@ -379,6 +409,139 @@ def profile_handle(n: int = 20000) -> None:
     print(text[text.find("ncalls"):].rstrip().replace(str(BENCH.parent) + "/", "").replace(site, ""))
 
 
+def _core_setup(root: str, names: list[str]) -> Any:
+    from socnav_stream.aggregator.core import Aggregator
+    from socnav_stream.wire import Environment, EpisodeControl, Task, encode
+
+    agg = Aggregator(root, lambda k, v: None, rules=Rules(rate_limit=1e9, idle_timeout=60))
+    for name in names:
+        agg.handle_sample(f"socnav/{FLEET}/{name}/env", encode(Environment(t=1.0, walls=[(0.0, 0.0, 1.0, 0.0)])))
+        agg.handle_sample(f"socnav/{FLEET}/{name}/task", encode(Task(t=1.0, task_id="t", x=1.0, y=1.0)))
+        agg.handle_sample(f"socnav/{FLEET}/{name}/episode", encode(EpisodeControl(t=1.0, action="start")))
+    return agg
+
+
+def core_samples(n: int, humans: bool, first: int = 0) -> list[tuple[str, bytes]]:
+    """(key, payload) of n samples over ROBOTS robots, as the publisher formats them: robot samples only, or
+    alternating humans (5 people) and robot samples (one 10 Hz tick = 1 robot + 1 humans sample)."""
+    out = []
+    for k in range(first, first + n):
+        tick, name = (k // 2, f"p{(k // 2) % ROBOTS:02d}") if humans else (k, f"p{k % ROBOTS:02d}")
+        i = tick // ROBOTS
+        t = 2.0 + 0.01 * i
+        if humans and k % 2 == 0:
+            people = ",".join(f'{{"id":{j},"x":{1.0 + j:.3f},"y":{0.01 * (i % 300):.3f},"angle":0.0}}'
+                              for j in range(5))
+            out.append((f"socnav/{FLEET}/{name}/humans", (HUMANS_FMT % (t - 0.005, i, people)).encode()))
+        else:
+            out.append((f"socnav/{FLEET}/{name}/robot", (ROBOT_FMT % (t, i, 0.001 * i, 0.5, 0.0)).encode()))
+    return out
+
+
+def core_cost(n: int = 20000, repeats: int = 5) -> dict[str, float]:
+    """Best-of-`repeats` CPU µs (this thread's CPU time, so other load on the machine counts less) per sample
+    of `Aggregator.handle_sample` (no Zenoh, archiving on) over n samples
+    of 20 robots with open episodes: robot samples only, and robot + humans (5 people) alternating."""
+    out: dict[str, float] = {}
+    names = [f"p{i:02d}" for i in range(ROBOTS)]
+    for label, humans in (("robot", False), ("robot+humans", True)):
+        best = float("inf")
+        with tempfile.TemporaryDirectory(prefix="socnav-ingest-core-") as root:
+            agg = _core_setup(root, names)
+            for r in range(repeats + 1):
+                batch = core_samples(n, humans, first=r * n)
+                gc.collect()
+                t0 = time.thread_time()
+                for key, payload in batch:
+                    agg.handle_sample(key, payload)
+                dt = (time.thread_time() - t0) / n
+                if r:  # the first round warms up
+                    best = min(best, dt)
+            assert agg.counters["rejected"] == 0, agg.counters
+        out[label] = 1e6 * best
+    return out
+
+
+def service_cost(n: int = 20000, repeats: int = 5, batch: int = 256) -> float:
+    """Best-of-`repeats` CPU µs per robot sample of the aggregator service's processing thread without Zenoh:
+    `Inbound` items as its callback makes them (with the producers' order attachment), handed to
+    `AggregatorService.handle_batch` in batches of `batch` (CausalOrder, control hold, core, latched check), each
+    followed by `tick` as the processing thread runs it (flushes, sweeps, provisional frame deltas: the bench's
+    robot clock runs at 100 Hz, so each episode sends a delta of 1000 frames per 10 s of episode time)."""
+    from socnav_stream.bus.service import Inbound
+    from socnav_stream.testing import MemorySession
+
+    names = [f"p{i:02d}" for i in range(ROBOTS)]
+    instances = {name: bytes([i + 1]) * 8 for i, name in enumerate(names)}
+    order = dict.fromkeys(names, 0)
+    best = float("inf")
+    with tempfile.TemporaryDirectory(prefix="socnav-ingest-svc-") as root:
+        svc = AggregatorService(MemorySession(), root, rules=Rules(rate_limit=1e9, idle_timeout=600))
+
+        def items(pairs: list[tuple[str, bytes]], kind: str = "sample") -> list[Any]:
+            out = []
+            for key, payload in pairs:
+                name = key.split("/")[2]
+                att = (instances[name], order[name])
+                out.append(Inbound(kind, key, payload, time.monotonic(), time.time_ns(), att))
+                order[name] += 1
+            return out
+
+        from socnav_stream.wire import Environment, EpisodeControl, Task, encode
+
+        opening = []
+        for name in names:
+            opening += [(f"socnav/{FLEET}/{name}/env", encode(Environment(t=1.0, walls=[(0.0, 0.0, 1.0, 0.0)]))),
+                        (f"socnav/{FLEET}/{name}/task", encode(Task(t=1.0, task_id="t", x=1.0, y=1.0))),
+                        (f"socnav/{FLEET}/{name}/episode", encode(EpisodeControl(t=1.0, action="start")))]
+        svc.handle_batch(items(opening, "control"))
+        time.sleep(svc._order.settle + 0.1)  # new producers are buffered `settle` s before their first release
+        svc.handle_batch([])
+        for r in range(repeats + 1):
+            todo = items(core_samples(n, False, first=r * n))
+            gc.collect()
+            t0 = time.thread_time()
+            for k in range(0, n, batch):
+                svc.handle_batch(todo[k:k + batch])
+                svc.core._last_sweep = float("-inf")  # sweep at every tick: every due delta inside the timing
+                svc.tick(time.monotonic())
+            dt = (time.thread_time() - t0) / n
+            if r:
+                best = min(best, dt)
+        assert svc.core.counters["rejected"] == 0 and not svc._order.waiting(), svc.core.counters
+        assert svc.core.counters["samples"] >= (repeats + 1) * n, svc.core.counters
+    return 1e6 * best
+
+
+def builder_bytes_per_tick(ticks: int = 6000) -> float:
+    """Python heap bytes (tracemalloc) an `EpisodeBuilder` holds per 10 Hz tick of one robot sample and one
+    humans sample with 5 people, decoded as the aggregator decodes them (no Zenoh, no archive)."""
+    import tracemalloc
+
+    from socnav_stream.aggregator.assembly import EpisodeBuilder
+    from socnav_stream.wire import codec
+    from socnav_stream.wire.messages import STREAM_MODELS
+
+    dec = getattr(codec, "decode_stream", None)
+    samples = [(k, p) for k, p in core_samples(2 * ROBOTS * ticks, True) if k.split("/")[2] == "p00"]  # one robot
+    msgs = []
+    for key, payload in samples:
+        stream = key.rsplit("/", 1)[1]
+        msgs.append((stream, dec(stream, payload) if dec else decode(STREAM_MODELS[stream], payload)))
+    gc.collect()
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    b = EpisodeBuilder(FLEET, "m", "e", Rules())
+    for stream, msg in msgs:
+        b.add(stream, msg)
+    del msgs  # only what the builder keeps
+    gc.collect()
+    held = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert b.counts.get("robot") == b.counts.get("humans") == len(samples) // 2, b.counts
+    return held / (len(samples) // 2)
+
+
 def publisher_cost(session: Any, endpoint: str, names: list[str], duration: float, root: Path,
                    rounds: int = 2) -> None:
     """Unpaced ingest with plain vs `zenoh.ext` advanced publishers (cache, miss detection, heartbeat,
@@ -412,6 +575,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 rates, 2 s steps (< 60 s)")
     parser.add_argument("--profile", action="store_true", help="also cProfile Aggregator.handle_sample offline")
+    parser.add_argument("--core", action="store_true",
+                        help="only the Zenoh-free core: Aggregator.handle_sample in us per sample (best of 5)")
+    parser.add_argument("--rss-only", action="store_true",
+                        help="only the RSS phases (robot, then robot + humans with 5 people) and the per-tick figure")
+    parser.add_argument("--capacity-only", action="store_true",
+                        help="only the unpaced capacity runs (no rate steps, no RSS)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="capacity runs per consumer, alternating; the best of each is kept (default 1)")
     parser.add_argument("--publisher-cost", action="store_true",
                         help="only compare plain and advanced (zenoh.ext) publishers, unpaced")
     args = parser.parse_args()
@@ -424,7 +595,19 @@ def main() -> int:
                          ("mcap", version("mcap"))]):
         print(line)
     log_counts = service_logging()
-    rates = RATES_QUICK if args.quick else RATES
+    if args.core:
+        for label, us in core_cost().items():
+            print(f"Aggregator.handle_sample without Zenoh, {label}: {us:.2f} CPU us per sample "
+                  f"(= {1e6 / us:.0f} samples/s on one thread; best of 5 x 20000)")
+        per_tick = builder_bytes_per_tick()
+        print(f"EpisodeBuilder heap per 10 Hz tick (1 robot + 1 humans sample with 5 people; tracemalloc): "
+              f"{per_tick:.0f} B")
+        us = service_cost()
+        print(f"AggregatorService.handle_batch + tick without Zenoh (Inbound batches of 256, robot samples): "
+              f"{us:.2f} CPU us per sample (= {1e6 / us:.0f} samples/s; best of 5 x 20000)")
+        print(f"total wall time {time.perf_counter() - start:.1f} s")
+        return 0
+    rates = () if args.capacity_only or args.rss_only else RATES_QUICK if args.quick else RATES
     duration = STEP_S_QUICK if args.quick else STEP_S
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -448,7 +631,8 @@ def main() -> int:
     try:
         time.sleep(1.0)
         # first, while this process's heap is fresh: freed memory from the rate steps would hide growth
-        rss = rss_test(session, pub, Path(tmp.name) / "rss", humans=not args.quick)
+        rss = [] if args.capacity_only else rss_test(session, pub, Path(tmp.name) / "rss",
+                                                     humans=args.rss_only or not args.quick)
         for rate in rates:
             results[("raw", rate)] = run_raw(session, pub, names, rate, duration)
             results[("aggregator", rate)] = run_aggregator(session, pub, names, rate, duration,
@@ -456,81 +640,105 @@ def main() -> int:
             r, a = results[("raw", rate)], results[("aggregator", rate)]
             print(f"  {rate:>6}/s: raw {r['received']}/{r['sent']}, aggregator {a['received']}/{a['sent']} "
                   f"(dropped {a['dropped']}); log records so far {log_counts}", flush=True)
-        capacity = {"raw": run_raw(session, pub, names, None, duration),
-                     "raw, queued (the service's hand-off)": run_queued(session, pub, names, None, duration),
-                     "aggregator": run_aggregator(session, pub, names, None, duration, Path(tmp.name) / "agg-max")}
+        capacity: dict[str, dict[str, Any]] = {}
+        runs = {"raw": lambda: run_raw(session, pub, names, None, duration),
+                "raw, decode_stream": lambda: run_raw_fast(session, pub, names, None, duration),
+                "raw, queued (the service's hand-off)": lambda: run_queued(session, pub, names, None, duration),
+                "aggregator": lambda k: run_aggregator(session, pub, names, None, duration,
+                                                       Path(tmp.name) / f"agg-max-{k}")}
+        for k in range(0 if args.rss_only else max(1, args.rounds)):
+            for kind, run in runs.items():
+                r = run(k) if kind == "aggregator" else run()
+                if r is None:
+                    continue
+                rate = r["received"] / (r["elapsed"] + r["drain"])
+                old = capacity.get(kind)
+                if old is None or rate > old["received"] / (old["elapsed"] + old["drain"]):
+                    capacity[kind] = r
     finally:
         pub.close()
         session.close()
         tmp.cleanup()
 
-    print()
-    rows = []
-    best = {"raw": 0, "aggregator": 0}
-    for (kind, rate), r in results.items():
-        ok = sustained(r, rate, duration)
-        if ok:
-            best[kind] = max(best[kind], rate)
-        rows.append((kind, rate, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
-                     f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"], r.get("lost", "-"),
-                     r["depth"] if kind == "aggregator" else "-", f"{r['drain']:.2f}", "yes" if ok else "no"))
-    rows.sort(key=lambda row: (row[0] != "raw", row[1]))
-    print(table(("consumer", "target /s", "sent", "achieved send /s", "processed", "processed/sent",
-                 "queue drops", "seq gaps", "max queue depth", "backlog after last send (s)", "sustained"), rows))
-    print()
-    print("per rate, aggregator vs raw (processed/sent):")
-    for rate in rates:
-        r, a = results[("raw", rate)], results[("aggregator", rate)]
-        print(f"  {rate:>6}/s: raw {100 * r['received'] / max(1, r['sent']):.2f} %, aggregator "
-              f"{100 * a['received'] / max(1, a['sent']):.2f} %")
-    top = max(rates)
-    for kind in ("raw", "aggregator"):
-        above = " (the highest rate tried; the limit may be higher)" if best[kind] == top else ""
-        print(f"{kind}: sustained without loss up to {best[kind]} samples/s{above}")
-    ratio = 100 * best["aggregator"] / best["raw"] if best["raw"] else float("nan")
-    verdict = "meets" if ratio >= RATIO_TARGET else "does NOT meet"
-    bound = " (an upper bound: raw was not pushed to its limit)" if best["raw"] == top else ""
-    print(f"aggregator/raw sustained rate: {ratio:.0f} %{bound}: {verdict} the >= {RATIO_TARGET:g} % target")
-    print()
-    print(f"capacity: the publisher unpaced for {duration:g} s (BLOCK congestion control: a slow consumer slows it):")
-    print()
-    crows = []
-    for kind, r in capacity.items():
-        busy = r["elapsed"] + r["drain"]
-        crows.append((kind, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
-                      f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"],
-                      r["depth"] if kind != "raw" else "-", f"{r['drain']:.2f}", f"{r['received'] / busy:.0f}"))
-    print(table(("consumer", "sent", "achieved send /s", "processed", "processed/sent", "queue drops",
-                 "max queue depth", "backlog after last send (s)", "processed /s (send time + backlog)"), crows))
-    cap_ratio = 100 * (capacity["aggregator"]["received"] / (capacity["aggregator"]["elapsed"]
-                                                              + capacity["aggregator"]["drain"])) / max(
-        1e-9, capacity["raw"]["received"] / (capacity["raw"]["elapsed"] + capacity["raw"]["drain"]))
-    verdict = "meets" if cap_ratio >= RATIO_TARGET else "does NOT meet"
-    print(f"aggregator/raw processing rate, unpaced: {cap_ratio:.0f} %: {verdict} the >= {RATIO_TARGET:g} % target")
+    if rates:
+        print()
+        rows = []
+        best = {"raw": 0, "aggregator": 0}
+        for (kind, rate), r in results.items():
+            ok = sustained(r, rate, duration)
+            if ok:
+                best[kind] = max(best[kind], rate)
+            rows.append((kind, rate, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
+                         f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"], r.get("lost", "-"),
+                         r["depth"] if kind == "aggregator" else "-", f"{r['drain']:.2f}", "yes" if ok else "no"))
+        rows.sort(key=lambda row: (row[0] != "raw", row[1]))
+        print(table(("consumer", "target /s", "sent", "achieved send /s", "processed", "processed/sent",
+                     "queue drops", "seq gaps", "max queue depth", "backlog after last send (s)", "sustained"), rows))
+        print()
+        print("per rate, aggregator vs raw (processed/sent):")
+        for rate in rates:
+            r, a = results[("raw", rate)], results[("aggregator", rate)]
+            print(f"  {rate:>6}/s: raw {100 * r['received'] / max(1, r['sent']):.2f} %, aggregator "
+                  f"{100 * a['received'] / max(1, a['sent']):.2f} %")
+        top = max(rates)
+        for kind in ("raw", "aggregator"):
+            above = " (the highest rate tried; the limit may be higher)" if best[kind] == top else ""
+            print(f"{kind}: sustained without loss up to {best[kind]} samples/s{above}")
+        ratio = 100 * best["aggregator"] / best["raw"] if best["raw"] else float("nan")
+        verdict = "meets" if ratio >= RATIO_TARGET else "does NOT meet"
+        bound = " (an upper bound: raw was not pushed to its limit)" if best["raw"] == top else ""
+        print(f"aggregator/raw sustained rate: {ratio:.0f} %{bound}: {verdict} the >= {RATIO_TARGET:g} % target")
+        print()
+    if capacity:
+        rounds = f", best of {args.rounds} alternating runs each" if args.rounds > 1 else ""
+        print(f"capacity: the publisher unpaced for {duration:g} s{rounds} (BLOCK congestion control: a slow consumer "
+              "slows it):")
+        print()
+        crows = []
+        for kind, r in capacity.items():
+            busy = r["elapsed"] + r["drain"]
+            crows.append((kind, r["sent"], f"{r['sent'] / r['elapsed']:.0f}", r["received"],
+                          f"{100 * r['received'] / max(1, r['sent']):.2f} %", r["dropped"],
+                          r["depth"] if kind != "raw" else "-", f"{r['drain']:.2f}", f"{r['received'] / busy:.0f}"))
+        print(table(("consumer", "sent", "achieved send /s", "processed", "processed/sent", "queue drops",
+                     "max queue depth", "backlog after last send (s)", "processed /s (send time + backlog)"), crows))
+        def per_s(kind: str) -> float:
+            r = capacity[kind]
+            return r["received"] / (r["elapsed"] + r["drain"])
+
+        for ref in ("raw", "raw, decode_stream"):
+            if ref not in capacity:
+                continue
+            cap_ratio = 100 * per_s("aggregator") / max(1e-9, per_s(ref))
+            verdict = "meets" if cap_ratio >= RATIO_TARGET else "does NOT meet"
+            what = "" if ref == "raw" else " (raw validating with the aggregator's decoder)"
+            print(f"aggregator/{ref} processing rate, unpaced{what}: {cap_ratio:.0f} %: {verdict} the >= "
+                  f"{RATIO_TARGET:g} % target")
     print(f"log records (CLI format, INFO, written to /dev/null): {log_counts}")
     print()
-    print("aggregator RSS (VmRSS of this process; the aggregator, its session and nothing else running):")
-    print()
-    base = rss[0][2]
-    rrows = []
-    prev = base
-    for label, n_open, value in rss:
-        if n_open < 0:
-            rrows.append((label, "", "", "", ""))
-            continue
-        rrows.append((label, n_open, f"{value / 2**20:.1f}", f"{(value - base) / 2**20:+.1f}",
-                      f"{(value - prev) / RSS_EPISODES / 1024:.0f}" if value != base and "+" in label else ""))
-        prev = value
-    print(table(("state", "open episodes", "RSS (MiB)", "vs 0 open (MiB)", "KiB per added episode"), rrows))
-    by = {label: value for label, _, value in rss}
-    human_phase = next((v for k, v in by.items() if "humans" in k), None)
-    robot_phase = next((v for k, v in by.items() if "robot samples only" in k), None)
-    if human_phase is not None and robot_phase is not None:
-        # each episode of the robot + humans phase received RSS_SAMPLES ticks of 1 robot + 1 humans sample
-        per_tick = (human_phase - robot_phase) / (RSS_EPISODES * RSS_SAMPLES)
-        verdict = "meets" if per_tick <= TICK_TARGET else "does NOT meet"
-        print(f"open-episode memory per 10 Hz tick (1 robot + 1 humans sample with 5 people): "
-              f"{per_tick:.0f} B ({verdict} the <= {TICK_TARGET} B target)")
+    if rss:
+        print("aggregator RSS (VmRSS of this process; the aggregator, its session and nothing else running):")
+        print()
+        base = rss[0][2]
+        rrows = []
+        prev = base
+        for label, n_open, value in rss:
+            if n_open < 0:
+                rrows.append((label, "", "", "", ""))
+                continue
+            rrows.append((label, n_open, f"{value / 2**20:.1f}", f"{(value - base) / 2**20:+.1f}",
+                          f"{(value - prev) / RSS_EPISODES / 1024:.0f}" if value != base and "+" in label else ""))
+            prev = value
+        print(table(("state", "open episodes", "RSS (MiB)", "vs 0 open (MiB)", "KiB per added episode"), rrows))
+        by = {label: value for label, _, value in rss}
+        human_phase = next((v for k, v in by.items() if "humans" in k), None)
+        robot_phase = next((v for k, v in by.items() if "robot samples only" in k), None)
+        if human_phase is not None and robot_phase is not None:
+            # each episode of the robot + humans phase received RSS_SAMPLES ticks of 1 robot + 1 humans sample
+            per_tick = (human_phase - robot_phase) / (RSS_EPISODES * RSS_SAMPLES)
+            verdict = "meets" if per_tick <= TICK_TARGET else "does NOT meet"
+            print(f"open-episode memory per 10 Hz tick (1 robot + 1 humans sample with 5 people): "
+                  f"{per_tick:.0f} B ({verdict} the <= {TICK_TARGET} B target)")
     if args.profile:
         print()
         profile_handle()

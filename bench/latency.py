@@ -352,7 +352,8 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
                 announced_at.append(time.time())
             published.append((k, v))
 
-        agg = Aggregator(root, publish, rules=Rules(idle_timeout=30))
+        jobs: list[Any] = []
+        agg = Aggregator(root, publish, rules=Rules(idle_timeout=30), closer=jobs.append)  # phase B timed apart
         for m in range(n):
             ep = eps[m % POOL]
             g = ep["sequence"][0]["goal"]
@@ -379,8 +380,10 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
             timed("aggregator: build the trajectory dict (EpisodeBuilder.trajectory)",
                   lambda state=state: state.episode.builder.trajectory("bench", "agg"))
             published.clear()
-            timed("aggregator: whole close (trajectory, announce, then scene + MCAP finish + fsync, JSON + fsync)",
+            timed("aggregator: close phase A, processing thread (trajectory + grid, JSON commit + fsync, announce)",
                   lambda put=put, t0=t0: put("episode", EpisodeControl(t=t0 + 20, action="end")))
+            timed("aggregator: close phase B on the closer thread (scene + Foxglove messages, MCAP finish + fsync)",
+                  lambda: jobs.pop()())
             payload = next(v for k, v in published if k.endswith("/closed"))
             msg = decode(EpisodeClosed, payload, 64 << 20)
             stages.setdefault("aggregator: of which closed_at -> announcement published", []).append(
@@ -473,8 +476,8 @@ def main() -> int:
     worker = sum(a for n, a in med.items() if n.startswith("worker:"))
     print(f"uncontended floor of closed_at -> scored_at (closed_at is taken after the trajectory and its grid are "
           f"built): aggregator {announce:.1f} ms (closed_at -> announcement published) + worker {worker:.1f} ms = "
-          f"{announce + worker:.1f} ms, plus Zenoh transfer and queueing (the scene messages and the MCAP/JSON "
-          "finish run after the announcement)")
+          f"{announce + worker:.1f} ms, plus Zenoh transfer and queueing (phase B of the close, the scene "
+          "messages and the MCAP finish, runs after the announcement on the aggregator's closer thread)")
     print()
     layout_arg = args.layout or ("in-process" if args.quick else "both")
     layouts = ("in-process", "separate") if layout_arg == "both" else (layout_arg,)

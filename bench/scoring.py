@@ -526,6 +526,14 @@ def main() -> int:
                   "peak": f">= {PEAK_TARGET:g} %", "parse": f"<= {PARSE_TARGET:g} %"}[what]
         print(f"{text}: {'meets' if ok else 'does NOT meet'} the {target} target")
 
+    # what 12x leaves for everything but the GRU: the baseline per file / 12 minus our inference per file
+    per_file = {k: 1e3 * t[k] / n_lib for k in ("base", "ours", "parse", "features", "infer")}
+    room = per_file["base"] / RATIO_TARGET - per_file["infer"]
+    print(f"ceiling: inference alone (fp32 GRU, max_batch 32) is {per_file['base'] / per_file['infer']:.1f}x the "
+          f"baseline; {RATIO_TARGET:g}x leaves {room:.2f} ms per file for reading, parsing, features and "
+          f"overhead (now {per_file['ours'] - per_file['infer']:.2f}: parse {per_file['parse']:.2f}, features "
+          f"{per_file['features']:.2f})")
+
     if args.profile:
         print()
         print(profile_text(lambda: [scorer.score_many([(load_episode(p), CONTEXT) for p in lib_files])

@@ -97,6 +97,11 @@ class Rejection(SocnavError):
         return f"{self.field}: {self.reason}" if self.field else self.reason
 
 
+class Untranslatable(SocnavError, TypeError):
+    """A wire model uses something `wire.codec.fast_struct` cannot express exactly (that model then has no
+    compiled decoding shortcut; the pydantic model decodes it)."""
+
+
 class BusError(SocnavError):
     """The Zenoh session could not be opened or configured, or a key expression is invalid."""
 

@@ -32,3 +32,15 @@ def test_drain_releases_everything_held_so_a_stop_loses_nothing():
     assert order.arrange([item("task", 1), item("episode", 0), item("robot", 2)], now=0.0) == []
     assert [i.extra[1] for i in order.drain()] == [0, 1, 2] and order.waiting() == 0
     assert [i.extra[1] for i in order.arrange([item("robot", 3)], now=0.1)] == [3]  # after a drain: straight on
+
+
+def test_a_gap_in_a_new_producers_history_is_waited_for_longer():
+    """History arrives when Zenoh's history query completes (up to its timeout): a gap among a new producer's
+    first items is held `history_hold`, not given up when settling ends."""
+    order = CausalOrder(hold=3.0, settle=2.0, history_hold=10.0)
+    assert order.arrange([item("episode", 0), item("robot", 2)], now=0.0) == []
+    assert [i.extra[1] for i in order.arrange([], now=2.5)] == [0]  # 1 missing: still waited for
+    assert order.arrange([], now=6.0) == []
+    assert [i.extra[1] for i in order.arrange([item("robot", 1)], now=7.0)] == [1, 2]
+    assert order.arrange([item("robot", 4)], now=8.0) == []  # a gap of live items: `hold`
+    assert [i.extra[1] for i in order.arrange([], now=11.5)] == [4] and order.gaps_given_up == 1

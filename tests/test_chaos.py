@@ -9,11 +9,13 @@ import json
 import os
 import random
 import signal
+import subprocess
+import sys
 import time
 from typing import Any
 
 import pytest
-from conftest import free_port, listening, spawn_cli, stop_proc
+from conftest import free_port, listening, stop_proc
 
 from socnav_stream.bus import open_session
 from socnav_stream.bus.advanced import CachePolicy
@@ -34,6 +36,9 @@ class Cluster:
         self.ep = f"tcp/127.0.0.1:{self.port}"
         self.archive = tmp_path / "archive"
         self.model = model
+        self.logdir = tmp_path / "logs"  # stderr of every process (a pipe nobody reads could fill and block it)
+        self.logdir.mkdir()
+        self._spawned = 0
         self.router = self._router()
         self.aggregator: Any = None
         self.workers: dict[str, Any] = {}
@@ -56,8 +61,22 @@ class Cluster:
         self.scores.append(s)
         self.score_seen.setdefault((s["fleet"], s["robot"], s["episode"]), time.monotonic())
 
+    def spawn(self, *args: str) -> Any:
+        """`socnav ARGS...` in its own process group, stderr into a log file of `logdir`."""
+        self._spawned += 1
+        path = self.logdir / f"{self._spawned:03d}-{args[0]}.log"
+        with open(path, "wb") as err:
+            proc = subprocess.Popen([sys.executable, "-m", "socnav_stream.cli", *args], stdout=subprocess.DEVNULL,
+                                    stderr=err, start_new_session=True)
+        proc.log_path = path
+        return proc
+
+    def read_logs(self) -> str:
+        """Everything the processes wrote to stderr so far."""
+        return "".join(p.read_text(errors="replace") for p in sorted(self.logdir.glob("*.log")))
+
     def _router(self) -> Any:
-        proc = spawn_cli("router", "--listen", self.ep)
+        proc = self.spawn("router", "--listen", self.ep)
         wait_until(lambda: listening(self.port), 30, message=f"the router listening on {self.ep}")
         return proc
 
@@ -65,7 +84,7 @@ class Cluster:
         return any(r.ok is not None for r in self.watch.liveliness().get(keys.alive(role, ident), timeout=1.0))
 
     def start_aggregator(self) -> None:
-        self.aggregator = spawn_cli("aggregator", "--archive", str(self.archive), "--connect", self.ep, "--id", AGG,
+        self.aggregator = self.spawn("aggregator", "--archive", str(self.archive), "--connect", self.ep, "--id", AGG,
                                     "--idle-timeout", "60", "--flush-interval", "0.5", "--announce-retry", "2",
                                     "--announce-retry-max", "4")
         wait_until(lambda: self.alive("aggregator", AGG), 40, message="the aggregator's liveliness token")
@@ -73,10 +92,9 @@ class Cluster:
     def kill_aggregator(self, sig: int) -> None:
         os.killpg(self.aggregator.pid, sig)
         self.aggregator.wait(60)
-        self.logs.append(stop_proc(self.aggregator))
 
     def start_worker(self, ident: str) -> None:
-        self.workers[ident] = spawn_cli("worker", "--model", self.model, "--connect", self.ep, "--id", ident)
+        self.workers[ident] = self.spawn("worker", "--model", self.model, "--connect", self.ep, "--id", ident)
         wait_until(lambda: self.alive("worker", ident), 40, message=f"worker {ident}'s liveliness token")
 
     def kill_router(self) -> None:
@@ -87,10 +105,12 @@ class Cluster:
         self.router = self._router()
 
     def close(self) -> None:
-        procs = [self.aggregator, *self.workers.values()]
-        self.logs += [stop_proc(p) for p in procs if p is not None]
+        for p in [self.aggregator, *self.workers.values()]:
+            if p is not None:
+                stop_proc(p)
         self.watch.close()
-        self.logs.append(stop_proc(self.router))
+        stop_proc(self.router)
+        self.logs.append(self.read_logs())
 
 
 @pytest.fixture
@@ -130,58 +150,74 @@ def _settle(c: Cluster, robots: list[ScriptedRobot], fleet: str, timeout: float 
 
 def _assert_clean(rep: Any, lossless: bool) -> None:
     assert rep.lost_silent == 0, rep.problems
-    assert (rep.episodes_lost, rep.split, rep.merged, rep.renamed) == (0, 0, 0, 0), rep.problems
+    # with losses allowed (a cache shorter than the outage), a whole episode sent while the aggregator was
+    # down may be gone: then every one of its samples is among those reported lost (lost_silent above)
+    assert (rep.episodes_lost if lossless else 0, rep.split, rep.merged, rep.renamed) == (0, 0, 0, 0), rep.problems
     assert rep.scored_twice == 0 and rep.unscored == 0, rep.problems
     if lossless:
         assert rep.archived == rep.sent and rep.lost_reported == 0, rep.row()
 
 
-@pytest.mark.xfail(run=False, strict=True, reason=(
-    "open defect (issue 9): after aggregator kills, episodes of a robot whose cache is shorter than the "
-    "outage are lost silently, some are archived again as <id>-2 and scored twice; run with --runxfail "
-    "or `python bench/chaos.py` to see it"))
-def test_aggregator_sigterm_and_kill9_at_random_moments(cluster):
-    """10 aggregator stops (SIGTERM and kill -9 in random order, at random moments) with 3 robots streaming.
-    Robots with the default 30 s cache lose nothing; a robot with a 0.25 s cache loses what its cache no
-    longer held while the aggregator was down, and every such sample is reported."""
-    c = cluster
-    c.start_worker("w-chaos")
-    c.start_aggregator()
-    rng = random.Random(9)
-    session = open_session(mode="client", connect=[c.ep])
-    full = _robots(session, "chaosA", 2)
-    tiny = _robots(session, "chaosB", 1, CachePolicy(seconds=0.25, rate=20.0))
-    runner = Runner([*full, *tiny]).start()
+def _kill_and_restart_at_random_moments(c: Cluster, robots: list[ScriptedRobot], seed: int = 9) -> None:
+    """10 aggregator stops (SIGTERM and kill -9 in random order, each 0.2 .. 1.5 s of streaming after the
+    restarted aggregator's token is up), then 1 s more of streaming, then the robots end their episodes."""
+    rng = random.Random(seed)
+    runner = Runner(robots).start()
     sigs = [signal.SIGTERM, signal.SIGKILL] * 5
     rng.shuffle(sigs)
     try:
         for sig in sigs:
-            due = _ticks(full) + rng.randint(4, 30)  # a random moment: 0.2 .. 1.5 s of streaming
-            wait_until(lambda d=due: _ticks(full) >= d, 30, message="robots streaming")
+            due = _ticks(robots) + rng.randint(4, 30)
+            wait_until(lambda d=due: _ticks(robots) >= d, 30, message="robots streaming")
             c.kill_aggregator(sig)
             c.start_aggregator()
-        mark = _ticks(full)
-        wait_until(lambda: _ticks(full) >= mark + 20, 30, message="robots streaming after the last restart")
+        mark = _ticks(robots)
+        wait_until(lambda: _ticks(robots) >= mark + 20, 30, message="robots streaming after the last restart")
     finally:
         runner.stop()
-    _settle(c, full + tiny, "chaosA")
-    _settle(c, full + tiny, "chaosB")
-    rep_full = check_archive(c.archive, "chaosA", full, c.scores)
-    rep_tiny = check_archive(c.archive, "chaosB", tiny, c.scores)
+
+
+def test_aggregator_sigterm_and_kill9_at_random_moments(cluster):
+    """10 aggregator stops (SIGTERM and kill -9 in random order, at random moments) with 3 robots streaming
+    with the default 30 s cache: nothing is lost, no episode is lost, split or merged, each scored once."""
+    c = cluster
+    c.start_worker("w-chaos")
+    c.start_aggregator()
+    session = open_session(mode="client", connect=[c.ep])
+    robots = _robots(session, "chaosA", 3)
+    _kill_and_restart_at_random_moments(c, robots)
+    _settle(c, robots, "chaosA")
+    rep = check_archive(c.archive, "chaosA", robots, c.scores)
     session.close()
-    print("aggregator kills, 30 s cache:", rep_full.row())
-    print("aggregator kills, 0.25 s cache:", rep_tiny.row())
-    _assert_clean(rep_full, lossless=True)
-    _assert_clean(rep_tiny, lossless=False)
+    print("aggregator kills, 30 s cache:", rep.row())
+    _assert_clean(rep, lossless=True)
 
 
 @pytest.mark.xfail(run=False, strict=True, reason=(
-    "open defect (issue 9): during a router outage the aggregator loses every robot liveliness token and "
-    "closes open episodes as robot-lost after lost_grace (5 s); the recovered samples then only count as "
-    "outside_episode (silent). With --lost-grace 30 nothing is lost (bench/chaos.py)"))
+    "open defect (issue 9): a robot whose cache (0.25 s) is shorter than the aggregator's down time loses "
+    "samples, as expected, but when no aggregator run ever archived anything of it (each restarted run is "
+    "killed while it still holds the robot's first items for ordering) the run that finally processes it "
+    "has no sequence state for it, so the samples before its cache window are not reported lost"))
+def test_a_short_cache_robot_s_losses_across_aggregator_kills_are_reported(cluster):
+    """The same kills with a robot whose cache holds 0.25 s: what its cache no longer held while no
+    aggregator processed it is lost, and every such sample is reported (error record, `lost_samples`)."""
+    c = cluster
+    c.start_worker("w-chaos")
+    c.start_aggregator()
+    session = open_session(mode="client", connect=[c.ep])
+    robots = _robots(session, "chaosB", 1, CachePolicy(seconds=0.25, rate=20.0))
+    _kill_and_restart_at_random_moments(c, robots)
+    wait_until(lambda: not list(c.archive.glob("chaosB/*/*/*.active")), 60, message="every episode closed")
+    rep = check_archive(c.archive, "chaosB", robots, c.scores)
+    session.close()
+    print("aggregator kills, 0.25 s cache:", rep.row())
+    _assert_clean(rep, lossless=False)
+
+
 def test_router_kill9_outages_of_1_3_and_7_s_lose_nothing(cluster):
     """Router kill -9 with outages of 1, 3 and 7 s (20 Hz robots): every sample recovered from the producers'
-    caches, every episode archived once and scored once."""
+    caches, every episode archived once and scored once. The aggregator has no transport during an outage
+    (`link_downs`): its idle and robot-lost timeouts wait, so the recovered samples land in their episodes."""
     c = cluster
     c.start_worker("w-chaos")
     c.start_aggregator()

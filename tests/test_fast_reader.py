@@ -200,6 +200,10 @@ VARIANTS = {
                                          raw["sequence"][0]["people"][0].update(zz="q")],
     "duplicate_person_id": lambda raw: raw["sequence"][1]["people"].append(dict(raw["sequence"][1]["people"][0])),
     "no_people_anywhere": lambda raw: [f.update(people=[]) for f in raw["sequence"]],
+    # the padding: the same count in every frame is a reshape, varying counts a masked scatter
+    "people_vary": lambda raw: [f.update(people=f["people"][: (i * 2) % 5]) for i, f in enumerate(raw["sequence"])],
+    "people_vary_last_empty": lambda raw: raw["sequence"][-1].update(people=[]),
+    "objects_vary": lambda raw: [f.update(objects=f["objects"] * (i % 3)) for i, f in enumerate(raw["sequence"])],
     "no_objects_anywhere": lambda raw: [f.update(objects=[]) for f in raw["sequence"]],
 }
 
@@ -238,12 +242,28 @@ BYTES_CASES = {
     "invalid_utf8_in_unknown_key": _text_case('"zz": "\xff"').replace(b"\xc3\xbf", b"\xff"),
     "utf16": json.dumps(make_traj(3)).encode("utf-16"),
     "exponent_floats": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 2E0').encode(),
+    # the digit-run check probes every 4300th byte: runs just over and at the limit, at several offsets
+    **{f"digits_{n}_after_{pad}_spaces": ('{' + " " * pad + '"zz": ' + "7" * n + ", "
+                                          + json.dumps(make_traj(3))[1:]).encode()
+       for n in (4300, 4301, 9000) for pad in (0, 1, 31, 32, 33, 4290)},
 }
 
 
 @pytest.mark.parametrize("name", sorted(BYTES_CASES))
 def test_bytes_cases(name, tmp_path):
     assert_same(write(tmp_path, name, BYTES_CASES[name]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([1, 3, 31, 32, 33, 64, 65, 4299, 4300, 4301, 4302, 9000]),
+                          st.sampled_from([b",", b" ", b"a", b".", b"-"])), max_size=12),
+       st.integers(0, 40))
+def test_long_digit_run_probe_equals_the_full_scan(runs, lead):
+    from socnav_stream.features import fast
+
+    data = b" " * lead + b"".join(b"7" * n + sep for n, sep in runs)
+    for d in (data, data.rstrip(b", a.-")):
+        assert fast._long_digit_run(d) == (fast._LONG_RUN in d.translate(fast._DIGITS))
 
 
 def test_unreadable_path_same_error(tmp_path):

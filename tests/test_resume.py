@@ -191,3 +191,25 @@ def test_a_replayed_first_sample_is_a_duplicate_not_a_producer_restart(tmp_path)
     put(agg, "episode", {"t": NOW + 50, "action": "start", "episode": "run-2", "seq": 0})  # a real restart
     assert agg.open_episodes() == {f"{F}/{R}": "run-2"}
     assert len(closed(sink)) == 1
+
+
+def test_samples_reported_lost_before_a_restart_stay_counted_in_the_resumed_episode(tmp_path):
+    """A gap reported lost into an open episode is journalled (`/socnav/lost`): after a kill and resume the
+    episode still counts it, per stream, and the final MCAP holds the loss report."""
+    agg, _sink, clock = open_run(tmp_path, n=3, eid="run-1")
+    put(agg, "robot", rs(NOW + 0.6, 6))  # seq 3..5 never arrive
+    clock.advance(agg.rules.gap_window + 1)
+    agg.tick()
+    assert agg.robots[(F, R)].episode.builder.lost == 3
+    agg.suspend()  # like a kill: the journal stays
+    b, sink2, _ = make(tmp_path)
+    b.start()
+    assert b.robots[(F, R)].episode.builder.lost == 3
+    put(b, "robot", rs(NOW + 0.7, 7))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink2)
+    assert ep.lost_samples == 3
+    read = read_episode(Layout(tmp_path).mcap_path(Layout(tmp_path).find(F, R, "run-1")))
+    assert json.loads(read.meta["socnav.close"]["lost_streams"]) == {"robot": 3}
+    reports = [json.loads(d) for topic, _, d in read.foreign if topic == "socnav/lost"]
+    assert reports == [{"stream": "robot", "lost": 3, "reason": reports[0]["reason"]}]

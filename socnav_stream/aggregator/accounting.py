@@ -10,8 +10,35 @@
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+
+LOST_TOPIC = "/socnav/lost"
+"""Journal channel of loss reports: one JSON message per sequence gap reported lost into an open episode, so
+a resumed episode keeps its `lost_samples` (and the final MCAP shows when samples went missing)."""
+LOST_SCHEMA_NAME = "socnav.LostSamples"
+LOST_SCHEMA = json.dumps({
+    "title": LOST_SCHEMA_NAME, "type": "object", "required": ["stream", "lost"],
+    "properties": {"stream": {"type": "string"}, "lost": {"type": "integer", "minimum": 1},
+                   "reason": {"type": "string"}}}).encode()
+
+
+def lost_record(stream: str, lost: int, reason: str) -> bytes:
+    """The `LOST_TOPIC` message body for `lost` samples of `stream` reported lost (`reason`)."""
+    return json.dumps({"stream": stream, "lost": int(lost), "reason": reason}).encode()
+
+
+def parse_lost(data: bytes) -> tuple[str, int] | None:
+    """(stream, count) of a `LOST_TOPIC` message, or None if it is not one."""
+    try:
+        body = json.loads(data)
+        stream, lost = body["stream"], body["lost"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(stream, str) or not isinstance(lost, int) or isinstance(lost, bool) or lost < 1:
+        return None
+    return stream, lost
 
 
 @dataclass

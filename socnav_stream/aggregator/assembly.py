@@ -48,6 +48,11 @@ class Rules:
     lost_grace: float = 5.0
     """Close with `robot-lost` this long after the robot's liveliness token disappears, unless it comes
     back or samples resume first (a router restart drops every token for a moment)."""
+    outage_grace: float = 30.0
+    """While this aggregator has no transport at all (its router is down), idle and robot-lost timeouts are
+    suspended for at most this many s (default: the producers' default cache window). On reconnection the
+    idle clocks and lost timers restart from then, so samples recovered from the producers' caches land in
+    their episodes; a robot whose token is still gone then closes `lost_grace` s later."""
     time_window: float = 86400.0
     """Accept a sample time t (seconds since the epoch) only within this many s of the receive clock;
     a relative clock (0 <= t < 1e9 s: simulation or replay time) is accepted as it is. Else: rejected."""
@@ -86,6 +91,8 @@ class Rules:
 
 
 RULE_HELP = {
+    "outage_grace": "while this aggregator has no transport (router down), no idle or robot-lost close for "
+                    "at most this many s; the timers restart on reconnection",
     "time_window": "accept sample times (epoch s) only within this many s of the receive clock",
     "clock_jump": "robot samples jumping more than this many s against the episode clock are not used",
     "clock_jump_confirm": "consecutive consistent clock jumps that close the episode as clock-jump",
@@ -114,8 +121,13 @@ class _Series:
     items: list[Any] = field(default_factory=list)
 
     def insert(self, t: float, item: Any) -> None:
-        i = bisect.bisect_right(self.times, t)
-        self.times.insert(i, t)
+        times = self.times
+        if not times or t >= times[-1]:  # the common case: in order
+            times.append(t)
+            self.items.append(item)
+            return
+        i = bisect.bisect_right(times, t)
+        times.insert(i, t)
         self.items.insert(i, item)
 
     def latest_at(self, t: float) -> Any | None:
@@ -130,6 +142,81 @@ class _Series:
         return len(self.times)
 
 
+_PLAIN = (None, None)
+ROBOT_COLUMNS = 6  # x, y, angle, speed_x, speed_y, speed_a
+
+
+class _RobotSeries:
+    """Robot samples sorted by producer time (ties keep receive order), packed as doubles: `times` and six
+    values per sample in `values` (x, y, angle, speed_x, speed_y, speed_a), plus a shared (shape, drive)
+    pair per sample (`_PLAIN` when neither is given): ~70 bytes per sample instead of ~300 as tuples."""
+
+    __slots__ = ("_pairs", "extra", "times", "values")
+
+    def __init__(self) -> None:
+        self.times = array("d")
+        self.values = array("d")
+        self.extra: list[tuple[dict[str, Any] | None, str | None]] = []
+        self._pairs: dict[tuple[Any, ...], tuple[dict[str, Any] | None, str | None]] = {}
+
+    def insert(self, t: float, values: tuple[float, ...], shape: dict[str, Any] | None, drive: str | None) -> None:
+        pair: tuple[dict[str, Any] | None, str | None] = _PLAIN
+        if shape is not None or drive is not None:  # one shared pair per distinct (shape, drive)
+            k = (drive, *shape.values()) if shape is not None else (drive,)
+            pair = self._pairs.get(k) or self._pairs.setdefault(k, (shape, drive))
+        times = self.times
+        if not times or t >= times[-1]:  # the common case: in order
+            times.append(t)
+            self.values.extend(values)
+            self.extra.append(pair)
+            return
+        i = bisect.bisect_right(times, t)
+        times.insert(i, t)
+        self.values[ROBOT_COLUMNS * i:ROBOT_COLUMNS * i] = array("d", values)
+        self.extra.insert(i, pair)
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+
+def _shape_dict(shape: Any) -> dict[str, Any]:
+    """A shape message (pydantic or the codec's Struct) as `ShapeMsg.model_dump()` gives it."""
+    return {"type": shape.type, "width": shape.width, "length": shape.length}
+
+
+def _pack_people(people: Any) -> Any:
+    """One humans sample's people: (id, x, y, angle) of each as doubles in one array (ids are at most 2^53
+    in magnitude, so exact as doubles), with a tuple of per-person keypoint arrays (or None) beside it
+    only when someone has keypoints."""
+    flat = array("d")
+    kps = None
+    for p in people:
+        flat.extend((p.id, p.x, p.y, p.angle))
+        if p.keypoints is not None:
+            kps = kps or {}
+            kps[len(flat) // 4 - 1] = array("d", [v for k in p.keypoints for v in k])
+    if kps is None:
+        return flat
+    return flat, tuple(kps.get(i) for i in range(len(flat) // 4))
+
+
+def _people(item: Any) -> list[dict[str, Any]]:
+    """The frame's `people` of a packed humans sample (`_pack_people`)."""
+    if type(item) is array:
+        it = iter(item)
+        return [{"id": int(pid), "x": x, "y": y, "angle": angle}
+                for pid, x, y, angle in zip(it, it, it, it, strict=False)]  # 4 values per person
+    flat, kps = item
+    out = []
+    for i in range(0, len(flat), 4):
+        d: dict[str, Any] = {"id": int(flat[i]), "x": flat[i + 1], "y": flat[i + 2], "angle": flat[i + 3]}
+        keypoints = kps[i // 4]
+        if keypoints is not None:
+            d["keypoints"] = [list(keypoints[j:j + 3]) for j in range(0, len(keypoints), 3)]
+        out.append(d)
+    return out
+
+
 @dataclass
 class EpisodeBuilder:
     fleet: str
@@ -137,7 +224,7 @@ class EpisodeBuilder:
     episode: str
     rules: Rules
     env: Environment | None = None
-    robot_samples: _Series = field(default_factory=_Series)
+    robot_samples: _RobotSeries = field(default_factory=_RobotSeries)
     humans: _Series = field(default_factory=_Series)
     objects: _Series = field(default_factory=_Series)
     tasks: _Series = field(default_factory=_Series)
@@ -152,8 +239,21 @@ class EpisodeBuilder:
         return t < self.newest - self.rules.reorder_window
 
     def add(self, stream: str, msg: Any) -> bool:
-        """Add a decoded sample; False if it was late (the caller archives it raw anyway)."""
-        self.counts[stream] = self.counts.get(stream, 0) + 1
+        """Add a decoded sample (a wire model or the codec's Struct of one); False if it was late (the caller
+        archives it raw anyway)."""
+        counts = self.counts
+        counts[stream] = counts.get(stream, 0) + 1
+        if stream == "robot":  # first: the most frequent
+            t = msg.t
+            if t < self.newest - self.rules.reorder_window:
+                self.late += 1
+                return False
+            shape = msg.shape
+            self.robot_samples.insert(t, (msg.x, msg.y, msg.angle, msg.speed_x, msg.speed_y, msg.speed_a),
+                                      _shape_dict(shape) if shape is not None else None, msg.drive)
+            if t > self.newest:
+                self.newest = t
+            return True
         if stream == "env":
             self.env = msg
             return True
@@ -165,18 +265,10 @@ class EpisodeBuilder:
         if self.is_late(msg.t):
             self.late += 1
             return False
-        # kept as plain tuples, not pydantic objects: an open episode holds every sample until it closes
-        # (about 7x less memory; the raw bytes are in the MCAP anyway)
-        if stream == "robot":
-            shape = msg.shape.model_dump() if msg.shape is not None else None
-            self.robot_samples.insert(msg.t, (msg.x, msg.y, msg.angle, msg.speed_x, msg.speed_y, msg.speed_a,
-                                              shape, msg.drive))
-            self.newest = max(self.newest, msg.t)
-        elif stream == "humans":
-            # keypoints packed as doubles (3 per point): ~8x less memory than tuples of floats
-            self.humans.insert(msg.t, tuple((p.id, p.x, p.y, p.angle,
-                                             array("d", [v for k in p.keypoints for v in k])
-                                             if p.keypoints is not None else None) for p in msg.people))
+        # kept packed, not as message objects: an open episode holds every sample until it closes (the raw
+        # bytes are in the MCAP anyway)
+        if stream == "humans":
+            self.humans.insert(msg.t, _pack_people(msg.people))
         elif stream == "objects":
             self.objects.insert(msg.t, tuple((o.id, o.type, o.x, o.y, o.angle, o.shape.type, o.shape.width,
                                               o.shape.length) for o in msg.objects))
@@ -203,41 +295,64 @@ class EpisodeBuilder:
         so a caller can build the frames in pieces (provisional deltas) exactly as `frames()` builds them.
         """
         out: list[dict[str, Any]] = []
-        times, items = self.robot_samples.times, self.robot_samples.items
+        series = self.robot_samples
+        times, values, extra = series.times, series.values, series.extra
         n = len(times)
         k = start
+        if k >= n or times[k] >= cutoff:
+            return out, k, shape
+        staleness = self.rules.staleness
+        # the humans/objects/task in force are found by walking each series along the (sorted) frame times:
+        # index j of a series is bisect_right(series.times, t), so j - 1 is its latest sample not newer than t
+        # (ties: the one received last); a humans/objects sample more than `staleness` older is not used
+        h_times, h_items = self.humans.times, self.humans.items
+        o_times, o_items = self.objects.times, self.objects.items
+        g_times, g_items = self.tasks.times, self.tasks.items
+        first = times[k]
+        hj, oj, gj = (bisect.bisect_right(h_times, first), bisect.bisect_right(o_times, first),
+                      bisect.bisect_right(g_times, first))
+        nh, no, ng = len(h_times), len(o_times), len(g_times)
+        first_task = self.first_task
+        goal_of: Any = None  # the task whose goal dict `goal_base` is
+        goal_base: dict[str, Any] = {}
         while k < n and times[k] < cutoff:
             t = times[k]
-            x, y, angle, vx, vy, va, r_shape, drive = items[k]
+            r_shape, drive = extra[k]
             if r_shape is not None:
                 shape = r_shape
             k += 1
             if k < n and times[k] == t:
                 continue  # same timestamp: keep the sample received last
-            task = self.tasks.latest_at(t) or self.first_task
+            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * (k - 1):ROBOT_COLUMNS * k]
+            while gj < ng and g_times[gj] <= t:
+                gj += 1
+            task = (g_items[gj - 1] if gj else None) or first_task
             goal: dict[str, Any]
             if task is None:
                 goal = {"type": "go-to", "human": None, "x": x, "y": y, "angle": angle,
                         "pos_threshold": 0.0, "angle_threshold": 0.0}
             else:
-                goal = {"type": task.type, "human": task.human, "x": task.x, "y": task.y, "angle": task.angle,
-                        "pos_threshold": task.pos_threshold, "angle_threshold": task.angle_threshold}
+                if task is not goal_of:
+                    goal_of = task
+                    goal_base = {"type": task.type, "human": task.human, "x": task.x, "y": task.y,
+                                 "angle": task.angle, "pos_threshold": task.pos_threshold,
+                                 "angle_threshold": task.angle_threshold}
+                goal = goal_base.copy()
             robot = {"x": x, "y": y, "angle": angle, "speed_x": vx, "speed_y": vy, "speed_a": va,
-                     "shape": dict(shape)}
+                     "shape": shape.copy()}
             if drive:
                 robot["drive"] = drive
-            people = [_person(p) for p in self._held(self.humans, t)]
+            while hj < nh and h_times[hj] <= t:
+                hj += 1
+            people = _people(h_items[hj - 1]) if hj and t - h_times[hj - 1] <= staleness else []
+            while oj < no and o_times[oj] <= t:
+                oj += 1
+            held = o_items[oj - 1] if oj and t - o_times[oj - 1] <= staleness else ()
             objects = [{"id": i, "type": kind, "x": ox, "y": oy, "angle": oa,
                         "shape": {"type": st, "width": w, "length": ln}}
-                       for i, kind, ox, oy, oa, st, w, ln in self._held(self.objects, t)]
+                       for i, kind, ox, oy, oa, st, w, ln in held]
             out.append({"timestamp": t, "robot": robot, "goal": goal, "people": people, "objects": objects})
         return out, k, shape
-
-    def _held(self, series: _Series, t: float) -> tuple[Any, ...]:
-        t_s = series.time_at(t)
-        if t_s is None or t - t_s > self.rules.staleness:
-            return ()
-        return series.latest_at(t)
 
     def trajectory(self, reason: str, aggregator: str) -> dict[str, Any]:
         env = self.env
@@ -258,14 +373,6 @@ class EpisodeBuilder:
         if task is not None and task.context_values is not None:
             traj["context_values"] = list(task.context_values)
         return traj
-
-
-def _person(p: tuple[Any, ...]) -> dict[str, Any]:
-    pid, x, y, angle, keypoints = p
-    d: dict[str, Any] = {"id": pid, "x": x, "y": y, "angle": angle}
-    if keypoints is not None:
-        d["keypoints"] = [list(keypoints[i:i + 3]) for i in range(0, len(keypoints), 3)]
-    return d
 
 
 def same_task(a: Task | None, b: Task) -> bool:

@@ -1,9 +1,10 @@
 """The aggregator's logic, free of Zenoh and threads: decoded samples in, archive files and messages out.
 
 Driven by `handle_sample` (every received producer sample, in processing order), `record_score`,
-`robot_lost`/`robot_alive`, `tick` (timeouts, flushing, gap reports, re-announcements) and `start`
-(resume what a previous run left open). Everything it sends goes through the injected `publish(key,
-payload)`, so a service can put it on Zenoh and tests can collect it. The parts:
+`robot_lost`/`robot_alive`, `link_down`/`link_up` (this aggregator's own connectivity), `tick` (timeouts,
+flushing, gap reports, re-announcements) and `start` (resume what a previous run left open). Everything
+it sends goes through the injected `publish(key, payload)`, so a service can put it on Zenoh and tests can
+collect it. The parts:
 
 * `episodes.EpisodeMachine`: when episodes open and close;
 * `accounting`: rate limits, sequence gaps (lost samples), error-record rate limits;
@@ -18,7 +19,7 @@ kind, with periodic summaries) and a counter; the episode is untouched.
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import json
 import logging
 import os
@@ -29,16 +30,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
+
 from socnav_stream import scene
 from socnav_stream.aggregator import recovery
-from socnav_stream.aggregator.accounting import ErrorLimiter, RateLimiter, StreamSeq
+from socnav_stream.aggregator.accounting import (
+    LOST_SCHEMA,
+    LOST_SCHEMA_NAME,
+    LOST_TOPIC,
+    ErrorLimiter,
+    RateLimiter,
+    StreamSeq,
+    lost_record,
+)
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
 from socnav_stream.aggregator.episodes import EpisodeMachine, OpenEpisode, RobotState, cost, ns
 from socnav_stream.aggregator.provisional import DEFAULT_INTERVAL, ProvisionalFeed
 from socnav_stream.archive import EpisodeRef, EpisodeWriter, Layout, ScoreStore
 from socnav_stream.errors import ArchiveError, InvalidId
 from socnav_stream.wire import keys
-from socnav_stream.wire.codec import Rejection, decode, encode
+from socnav_stream.wire.codec import Rejection, decode, decode_stream, encode
 from socnav_stream.wire.keys import check_id
 from socnav_stream.wire.messages import (
     STREAM_MODELS,
@@ -65,6 +76,25 @@ SWEEP_INTERVAL = 0.2
 _CLOSED_INDEX = 100_000
 _MAX_PENDING = 100_000
 _REANNOUNCE_PER_TICK = 50
+_KEY_CACHE = 100_000  # producer keys remembered with their checked ids (cleared when full)
+
+
+Closer = Callable[[Callable[[], None]], Any]
+"""Runs phase B of a close (`closer(job)`): `inline` here, a bounded worker thread in the service."""
+
+
+def inline(job: Callable[[], None]) -> None:
+    """The default `closer`: phase B of a close runs at once, on the caller's thread."""
+    job()
+
+
+def dump_json(value: Any) -> bytes:
+    """Compact JSON bytes of a trajectory dict (msgspec, ~10x the stdlib; the stdlib for what msgspec refuses,
+    e.g. ints beyond 64 bits). Its numbers are finite: every sample was validated (msgspec writes NaN as null)."""
+    try:
+        return msgspec.json.encode(value)
+    except (TypeError, OverflowError, msgspec.EncodeError):
+        return json.dumps(value, allow_nan=False, separators=(",", ":")).encode()
 
 
 @dataclass
@@ -92,13 +122,17 @@ class Aggregator:
         is written into it; it never raises and never blocks (the catalogue can be rebuilt from the files).
     provisional_interval: seconds of episode time between the open episodes' frame deltas for provisional
         scores (`aggregator.provisional`; 0: none).
+    closer: runs phase B of every close (scene messages, MCAP summary, `.active` -> `.mcap`) given as a
+        no-argument callable; default `inline` (at once). A service passes a bounded worker thread and drains
+        it before exit; the core itself starts no thread.
     """
 
     def __init__(self, archive_root: str | os.PathLike[str] | Layout, publish: Publish, *,
                  rules: Rules | None = None, source: str = "aggregator", clock: Any = time,
                  on_closed: Callable[[EpisodeClosed], None] | None = None, catalogue: Any = None,
-                 provisional_interval: float = DEFAULT_INTERVAL) -> None:
+                 provisional_interval: float = DEFAULT_INTERVAL, closer: Closer = inline) -> None:
         self.rules = rules or Rules()
+        self.closer = closer
         self.layout = archive_root if isinstance(archive_root, Layout) else Layout(
             Path(archive_root), max_open_files=max(1, self.rules.max_open_writers))
         self.root = Path(self.layout.root)
@@ -110,6 +144,7 @@ class Aggregator:
         self.scores = ScoreStore(self.layout)
         self.robots: OrderedDict[tuple[str, str], RobotState] = OrderedDict()  # least recently active first
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.counters["finish_failed"] = 0  # phase B failures (the committed journals wait for the next start)
         self.machine = EpisodeMachine(self)
         self.errors = ErrorLimiter(self.rules.error_burst, self.rules.error_rate, self.rules.error_summary)
         self.closed_index: OrderedDict[tuple[str, str, str], EpisodeRef] = OrderedDict()
@@ -121,6 +156,7 @@ class Aggregator:
         self._last_sweep = float("-inf")
         self._archived_until: dict[tuple[str, str], float] = {}  # see start(): no episode archived twice
         self._guard_until = float("-inf")
+        self._keys: dict[str, tuple[str, str, str]] = {}  # see handle_sample
         self.provisional = ProvisionalFeed(publish, provisional_interval, source, clock.time)
 
     # ------------------------------------------------------------------ errors
@@ -166,22 +202,30 @@ class Aggregator:
         """
         rx = self.clock.monotonic() if rx is None else rx
         rx_ns = self.clock.time_ns() if rx_ns is None else rx_ns
-        self.position = max(self.position, rx)
-        parsed = keys.parse(key)
-        if parsed is None or parsed.kind not in STREAM_MODELS:
-            return  # not a producer stream (announcements, scores, errors, other services)
-        known = self.robots.get((parsed.fleet, parsed.robot))
-        if known is not None:  # its ids were checked when it was first seen
-            fleet, robot = known.fleet, known.robot
-        else:
+        if rx > self.position:
+            self.position = rx
+        ids = self._keys.get(key)  # (fleet, robot, stream) of a producer key whose ids were checked before
+        if ids is None:
+            parsed = keys.parse(key)
+            if parsed is None or parsed.kind not in STREAM_MODELS:
+                return  # not a producer stream (announcements, scores, errors, other services)
             try:
-                fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
+                ids = (check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot"), parsed.kind)
             except InvalidId as exc:
                 self.reject(None, None, key, "bad-key", str(exc), "key")
                 return
-        state = self._state(fleet, robot, key, rx)
-        if state is None:
-            return
+            if len(self._keys) >= _KEY_CACHE:
+                self._keys.clear()
+            self._keys[key] = ids
+        fleet, robot, stream = ids
+        state = self.robots.get((fleet, robot))
+        if state is not None:  # `_state` for a known robot, inlined
+            self.robots.move_to_end((fleet, robot))
+            state.last_rx = rx
+        else:
+            state = self._state(fleet, robot, key, rx)
+            if state is None:
+                return
         if not latched and not state.rate.allow(rx):
             self.counters["throttled"] += 1
             if rx - state.last_rate_report >= 1.0:
@@ -189,18 +233,20 @@ class Aggregator:
                 self.reject(fleet, robot, key, "rate-limit", f"more than {self.rules.rate_limit:g} samples/s; "
                             f"{state.rate.dropped} dropped so far")
             return
-        stream = parsed.kind
         try:
-            msg = decode(STREAM_MODELS[stream], payload, self.rules.max_message_bytes)
+            msg = decode_stream(stream, payload, self.rules.max_message_bytes)
         except Rejection as rej:
             self.reject(fleet, robot, key, rej.kind, rej.reason, rej.field)
             self._archive_rejected(state, key, payload, rej.reason, rej.field, rej.kind, rx_ns)
             return
-        why = self._time_problem(msg.t, rx_ns)
-        if why is not None:
-            self.counters["time_rejected"] += 1
-            self.reject(fleet, robot, key, "clock", why, "t", msg.t)
-            return
+        t = msg.t
+        if not (0.0 <= t < RELATIVE_CLOCK or  # what `_time_problem` accepts, checked inline first
+                (0.0 <= t <= MCAP_MAX_T and abs(t - rx_ns / 1e9) <= self.rules.time_window)):
+            why = self._time_problem(t, rx_ns)
+            if why is not None:
+                self.counters["time_rejected"] += 1
+                self.reject(fleet, robot, key, "clock", why, "t", t)
+                return
         if self._archived_until and state.episode is None and not latched and \
                 msg.t <= self._archived_until.get((fleet, robot), float("-inf")):
             self.counters["duplicates"] += 1  # history replayed by a producer's cache: already archived
@@ -330,12 +376,22 @@ class Aggregator:
                 ep = into or state.episode
                 if ep is not None:
                     ep.builder.lost += gap
+                    ep.lost_streams[stream] = ep.lost_streams.get(stream, 0) + gap
+                    self._journal_lost(ep, stream, gap, why or "not recovered in time")
                     if stream in ("episode", "task") and "control-gap" not in ep.flags:
                         ep.flags.append("control-gap")
                 self.reject(state.fleet, state.robot, keys.stream(state.fleet, state.robot, stream), "lost",
                             f"{gap} {stream} sample(s) missing and not recovered "
                             f"{why or f'within {self.rules.gap_window:g} s'} (lost in transit or while this "
                             "aggregator was down)", "seq")
+
+    def _journal_lost(self, ep: OpenEpisode, stream: str, gap: int, why: str) -> None:
+        """Write a loss report into the episode's journal (a resumed episode keeps its lost counts)."""
+        try:
+            ep.writer.add_foreign(LOST_TOPIC, LOST_SCHEMA_NAME, "jsonschema", LOST_SCHEMA, "json",
+                                  self.clock.time_ns(), lost_record(stream, gap, why))
+        except (OSError, ArchiveError) as exc:
+            log.warning("cannot journal a loss report: %s", exc)
 
     # ------------------------------------------------------------------ writers
 
@@ -402,17 +458,16 @@ class Aggregator:
         if frames < self.rules.min_frames:
             self._refuse_episode(ep, reason, frames)
             return
-        described = scene.describe(traj)  # once: for the grid and for the scene messages
-        if not traj.get("grid"):  # the dataset format requires the occupancy grid (§A.2)
-            traj["grid"] = scene.occupancy_grid(described)
-            described = dataclasses.replace(described, grid=traj["grid"])
+        if not traj.get("grid"):  # the dataset format requires the occupancy grid (§A.2); no scene needed
+            traj["grid"] = scene.occupancy_grid(traj)
         task = b.task
         closed_at = self.clock.time()
         meta = {"reason": reason, "frames": str(frames), "late_samples": str(b.late), "lost_samples": str(b.lost),
                 "rejected_samples": str(b.rejected), "closed_at": repr(closed_at),
                 "task": task.model_dump_json() if task else "", "context": (task.context or "") if task else "",
-                "flags": ",".join(ep.flags)}
-        data = json.dumps(traj, allow_nan=False).encode()  # serialised once: JSON file, attachment, announcement
+                "flags": ",".join(ep.flags),
+                "lost_streams": json.dumps(ep.lost_streams, sort_keys=True) if ep.lost_streams else ""}
+        data = dump_json(traj)  # serialised once: JSON file, attachment, announcement
         times = b.robot_samples.times
         msg = EpisodeClosed(
             fleet=b.fleet, robot=b.robot, episode=b.episode, reason=reason,
@@ -429,14 +484,13 @@ class Aggregator:
                                      self.rules.announce_retry)
         while len(self.pending) > _MAX_PENDING:  # no worker for a long time: the next start finds the rest
             del self.pending[next(iter(self.pending))]
-        # finish the files first, then announce: a `closed` announcement always names an archived episode
-        # (a kill between the two leaves a closed episode that the next start re-announces; announcing first
-        # would let a kill leave an announced episode that the next start resumes as open)
-        extra = scene.foxglove.messages(
-            described, reason=reason, counts={"late": b.late, "lost": b.lost, "rejected": b.rejected},
-            closed_ns=round(closed_at * 1e9), relative_start_ns=round(ep.writer.opened_at * 1e9))
+        # commit first (close metadata into the journal, then the trajectory JSON: the commit point), then
+        # announce: a `closed` announcement always names an archived episode (a kill between the two leaves a
+        # committed episode that the next start finishes and re-announces; announcing first would let a kill
+        # leave an announced episode that the next start resumes as open). The rest (scene messages, MCAP
+        # attachment + summary, `.active` -> `.mcap`) is phase B, handed to `closer` below.
         try:
-            ep.writer.close(data, meta, extra_messages=extra)
+            ep.writer.commit(data, meta)
         except BaseException:  # not archived after all: no score record may name it (the .active stays)
             self.pending.pop(eid, None)
             self.closed_index.pop(eid, None)
@@ -452,9 +506,28 @@ class Aggregator:
                 self.on_closed(msg)
             except Exception:
                 log.exception("on_closed hook failed")
+        counts = {"late": b.late, "lost": b.lost, "rejected": b.rejected}
+        self.closer(functools.partial(self._finalize, ep.writer, traj, msg, counts))  # then the catalogue
+
+    def _finalize(self, writer: EpisodeWriter, traj: dict[str, Any], msg: EpisodeClosed,
+                  counts: dict[str, int]) -> None:
+        """Phase B of a close, run by `closer` (maybe on its thread: touches only the committed writer and
+        thread-safe sinks): the scene description and its Foxglove messages, `EpisodeWriter.finalize`, then
+        the catalogue (closed + announced, so its row describes the final MCAP; a score recorded before
+        that is kept). A failure leaves the committed journal, which the next start finishes
+        (`recovery.finish_committed`)."""
+        try:
+            extra = scene.foxglove.messages(scene.describe(traj), reason=msg.reason, counts=counts,
+                                            closed_ns=round(msg.closed_at * 1e9),
+                                            relative_start_ns=round(writer.opened_at * 1e9))
+            writer.finalize(extra)
+        except Exception as exc:
+            self.counters["finish_failed"] += 1
+            log.error("cannot finish the MCAP of %s (committed; the next start finishes it): %s",
+                      writer.ref.name, exc)
         if self.catalogue is not None:
             self.catalogue.closed(msg)
-            self.catalogue.announced(*eid)
+            self.catalogue.announced(msg.fleet, msg.robot, msg.episode)
 
     def _announce(self, msg: EpisodeClosed) -> None:
         self.counters["announced"] += 1
@@ -468,7 +541,8 @@ class Aggregator:
                "not archived as a trajectory, not scored")
         ep.writer.discard()
         record = {"fleet": b.fleet, "robot": b.robot, "episode": b.episode, "reason": reason, "frames": frames,
-                  "samples": b.counts, "why": why, "closed_at": self.clock.time(), "aggregator": self.source}
+                  "samples": b.counts, "why": why, "closed_at": self.clock.time(), "aggregator": self.source,
+                  "lost_samples": b.lost, "lost_streams": dict(ep.lost_streams)}  # losses reported into it
         try:  # a small record instead of MCAP + JSON (a flood of `start`s costs one file each, no scoring)
             path = self.layout.rejected_path(ep.ref)
             self.layout.make_dirs(path.parent)
@@ -489,11 +563,39 @@ class Aggregator:
         if state is not None and state.episode is not None:
             state.lost_at = self.clock.monotonic() if now is None else now
 
-    def robot_alive(self, fleet: str, robot: str) -> None:
-        """The robot's liveliness token is (back) up."""
+    def robot_alive(self, fleet: str, robot: str, now: float | None = None) -> None:
+        """The robot's liveliness token is (back) up. Back after a loss: its episode's idle clock restarts
+        at `now` (receive clock), so what its cache recovers from the gap has time to arrive."""
         state = self.robots.get((fleet, robot))
         if state is not None:
+            if state.lost_at is not None and state.episode is not None:
+                ep = state.episode
+                now = self.clock.monotonic() if now is None else now
+                ep.last_robot_rx = max(now, ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx)
             state.lost_at = None
+
+    def robot_waiting(self, fleet: str, robot: str, rx: float) -> None:
+        """Samples of the robot received at `rx` wait in the service's reorder buffer for a gap (recovery
+        from its producer's cache): it is sending, so its episode is not idle before `rx`."""
+        state = self.robots.get((fleet, robot))
+        ep = state.episode if state is not None else None
+        if ep is not None and (ep.last_robot_rx is None or rx > ep.last_robot_rx):
+            ep.last_robot_rx = rx
+
+    def link_down(self, now: float | None = None) -> None:
+        """This aggregator has no transport at all (its router is down): no idle or robot-lost close for at
+        most `Rules.outage_grace` s from `now` (receive clock), while the producers' caches keep the data."""
+        if self.machine.link_down_at is None:
+            self.counters["link_downs"] = self.counters.get("link_downs", 0) + 1
+            log.warning("no transport: idle and robot-lost timeouts suspended for at most %g s",
+                        self.rules.outage_grace)
+        self.machine.link_down(self.clock.monotonic() if now is None else now)
+
+    def link_up(self, now: float | None = None) -> None:
+        """A transport is back: idle clocks and robot-lost timers of open episodes restart from `now`."""
+        if self.machine.link_down_at is not None:
+            log.info("transport back: idle and robot-lost timers restart now")
+        self.machine.link_up(iter(list(self.robots.values())), self.clock.monotonic() if now is None else now)
 
     def tick(self, now: float | None = None) -> None:
         """Timeouts at processing position `now` (receive clock), flushing, gap reports, re-announcements.
@@ -560,7 +662,8 @@ class Aggregator:
                 self.machine.close(state, "superseded")
             ep = OpenEpisode(rebuilt.builder, rebuilt.writer, rebuilt.ref, self.clock.monotonic(),
                              last_robot_rx=self.clock.monotonic(), started=rebuilt.started, resumed=True,
-                             clock=rebuilt.clock, memory=rebuilt.memory)
+                             clock=rebuilt.clock, memory=rebuilt.memory,
+                             lost_streams=dict(rebuilt.lost_streams))
             ep.flags.append("resumed")
             state.episode = ep
             state.env, state.task = rebuilt.env, rebuilt.task

@@ -48,6 +48,7 @@ class OpenEpisode:
     jumps: list[tuple[float, float, bytes, int]] = field(default_factory=list)  # unconfirmed clock jumps
     flags: list[str] = field(default_factory=list)
     resumed: bool = False
+    lost_streams: dict[str, int] = field(default_factory=dict)  # samples reported lost, per stream
 
 
 @dataclass
@@ -110,6 +111,7 @@ class EpisodeMachine:
     def __init__(self, host: Host) -> None:
         self.host = host
         self.rules = host.rules
+        self.link_down_at: float | None = None  # when this aggregator lost its last transport (see `expire`)
 
     # ------------------------------------------------------------------ samples
 
@@ -257,8 +259,35 @@ class EpisodeMachine:
 
     # ------------------------------------------------------------------ time
 
+    def link_down(self, now: float) -> None:
+        """This aggregator has no transport any more (receive clock `now`): timeouts are suspended."""
+        if self.link_down_at is None:
+            self.link_down_at = now
+
+    def link_up(self, states: Iterator[RobotState], now: float) -> None:
+        """A transport is back at `now`: the idle clocks of open episodes and the robot-lost timers restart
+        from `now`, so what the producers' caches recover has time to arrive (tokens still missing then
+        close `lost_grace` s later)."""
+        if self.link_down_at is None:
+            return
+        self.link_down_at = None
+        for state in states:
+            ep = state.episode
+            if ep is None:
+                continue
+            ep.last_robot_rx = max(now, ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx)
+            if state.lost_at is not None:
+                state.lost_at = max(state.lost_at, now)
+
+    def suspended(self, now: float) -> bool:
+        """Whether timeouts are suspended at `now`: no transport, for less than `outage_grace` s so far."""
+        return self.link_down_at is not None and now - self.link_down_at < self.rules.outage_grace
+
     def expire(self, states: Iterator[RobotState], now: float) -> None:
-        """Idle and robot-lost timeouts at processing position `now` (receive clock, monotonic s)."""
+        """Idle and robot-lost timeouts at processing position `now` (receive clock, monotonic s); none while
+        the link is down (`link_down`), for at most `outage_grace` s, then the usual rules apply."""
+        if self.suspended(now):
+            return
         for state in states:
             ep = state.episode
             if ep is None:

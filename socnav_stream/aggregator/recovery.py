@@ -6,11 +6,14 @@ the archive id) and whether it was started — then copied into a fresh journal 
 (`.active` → `.active.recovering` while copying; a crash then leaves the original, which the next start
 uses again). The robot's next samples continue the same episode, which later closes with its real
 outcome; samples lost while the aggregator was down show up as sequence gaps. A journal whose last
-control message is an `end`/`abort` (a crash between the end and the close) is closed at once.
+control message is an `end`/`abort` (a crash between the end and the close) is closed at once. A journal
+whose trajectory JSON exists is a committed close (a kill between phase A and phase B of the close): its
+MCAP is finished (`finish_committed`), never resumed, and the episode is re-announced if unscored.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -19,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from socnav_stream import scene
+from socnav_stream.aggregator.accounting import LOST_SCHEMA, LOST_SCHEMA_NAME, LOST_TOPIC, parse_lost
 from socnav_stream.aggregator.assembly import EpisodeBuilder, Rules
 from socnav_stream.aggregator.episodes import cost
 from socnav_stream.archive import (
@@ -27,10 +32,12 @@ from socnav_stream.archive import (
     EpisodeRef,
     EpisodeWriter,
     Layout,
+    ReadEpisode,
     ScoreStore,
     decoded_samples,
     read_episode,
 )
+from socnav_stream.archive.writer import CLOSE_META
 from socnav_stream.wire.codec import Rejection, decode
 from socnav_stream.wire.messages import STREAM_MODELS, ArchivePaths, EpisodeClosed, Task
 
@@ -55,6 +62,7 @@ class Rebuilt:
     memory: int = 0
     samples: int = 0
     truncated: bool = False
+    lost_streams: dict[str, int] = field(default_factory=dict)  # loss reports journalled so far
 
 
 def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str, str], None] | None = None,
@@ -71,6 +79,9 @@ def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str,
         if ref is None or (fleets is not None and ref.fleet not in fleets):
             continue
         try:
+            if layout.trajectory_path(ref).is_file():  # a committed close (phase A done): finish, never resume
+                finish_committed(layout, active, rules)
+                continue
             rebuilt = resume_one(layout, active, rules, source)
         except Exception as exc:  # a corrupt journal, a full disk: report it, go on with the next
             log.error("cannot resume %s: %s; left in place", active, exc)
@@ -137,11 +148,97 @@ def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebui
             out.task = (msg, s.payload, s.receive_ns)
         elif s.stream == "robot":
             out.clock = (msg.t, s.receive_ns / 1e9)
+    for topic, log_ns, data in read.foreign:  # loss reports: the resumed episode keeps its lost counts
+        lost = parse_lost(data) if topic == LOST_TOPIC.lstrip("/") else None
+        if lost is None:
+            continue
+        writer.add_foreign(LOST_TOPIC, LOST_SCHEMA_NAME, "jsonschema", LOST_SCHEMA, "json", log_ns, data)
+        b.lost += lost[1]
+        out.lost_streams[lost[0]] = out.lost_streams.get(lost[0], 0) + lost[1]
     writer.flush()
     os.unlink(recovering)
     log.info("resumed %s (%d samples, %d frames so far%s)", ref.name, out.samples, len(b.robot_samples),
              ", truncated tail" if read.truncated else "")
     return out
+
+
+def finish_committed(layout: Layout, active: Path, rules: Rules) -> EpisodeRef | None:
+    """Finish the MCAP of a committed close: journal `active` whose trajectory JSON exists (a kill between
+    phase A and phase B of `Aggregator.finish`). The episode is closed, not resumed: its final `.mcap` gets
+    the journal's samples (and loss reports), the JSON's exact bytes as the attachment, the scene messages
+    and the close metadata — the journal's own `socnav.close` record (written before the JSON), else one
+    rebuilt from the JSON and the journal (`close_meta_from_json`). A journal that is already a complete
+    MCAP (kill after its summary, before the rename) is only renamed. The JSON is never rewritten.
+    Returns the episode (None if the path is not an archive journal); its announcement is left to the
+    unscored-episode logic of the caller."""
+    ref = layout.parse(active)
+    if ref is None:
+        return None
+    json_path = layout.trajectory_path(ref)
+    data = json_path.read_bytes()
+    read = read_episode(active)
+    if not read.truncated and read.trajectory is not None and read.meta.get(CLOSE_META):
+        os.replace(active, layout.mcap_path(ref))  # phase B wrote everything; only the rename was missing
+        log.info("finished %s (complete journal renamed)", ref.name)
+        return ref
+    info = read.episode
+    if not info:
+        raise ArchiveError(f"no socnav.episode metadata ({read.error or 'not an episode journal'})")
+    traj = json.loads(data)
+    close = dict(read.meta.get(CLOSE_META) or {}) or close_meta_from_json(read, traj, json_path)
+    try:
+        opened_at = float(info.get("opened_at") or 0.0) or time.time()
+    except ValueError:
+        opened_at = time.time()
+    recovering = layout.recovering_path(ref)
+    os.replace(active, recovering)
+    writer = EpisodeWriter(layout, ref, meta={k: v for k, v in info.items() if k not in _BASE_META},
+                           flush_interval=3600.0, opened_at=opened_at, rejected_budget=rules.max_rejected_bytes)
+    for s in read.samples:
+        writer.copy(s)
+    for topic, log_ns, body in read.foreign:  # loss reports only: scene messages are made again below
+        if topic == LOST_TOPIC.lstrip("/") and parse_lost(body) is not None:
+            writer.add_foreign(LOST_TOPIC, LOST_SCHEMA_NAME, "jsonschema", LOST_SCHEMA, "json", log_ns, body)
+
+    def num(name: str) -> int:
+        return _int_meta(close, name)
+
+    try:
+        closed_at = float(close.get("closed_at") or 0.0) or json_path.stat().st_mtime
+    except ValueError:
+        closed_at = json_path.stat().st_mtime
+    counts = {"late": num("late_samples"), "lost": num("lost_samples"), "rejected": num("rejected_samples")}
+    extra = scene.foxglove.messages(scene.describe(traj), reason=close.get("reason") or None, counts=counts,
+                                    closed_ns=round(closed_at * 1e9), relative_start_ns=round(opened_at * 1e9))
+    writer.commit(data, close, write_json=False)
+    writer.finalize(extra)
+    os.unlink(recovering)
+    log.info("finished %s (closed before the previous run stopped; %d samples)", ref.name, len(read.samples))
+    return ref
+
+
+def close_meta_from_json(read: ReadEpisode, traj: dict[str, Any], json_path: Path) -> dict[str, str]:
+    """The `socnav.close` metadata of a committed close whose journal lost it (it is handed to the OS, not
+    fsynced, before the JSON is written: only a power loss can drop it): reason from the trajectory's
+    metadata, frames from its sequence, closed_at = the JSON's mtime, task = the journal's last `task`,
+    rejected samples counted in the journal, lost ones from its loss reports; late samples are unknown (0).
+    `flags` says "close-meta-rebuilt"."""
+    try:
+        md = json.loads(traj.get("metadata") or "{}")
+    except (TypeError, ValueError):
+        md = {}
+    md = md if isinstance(md, dict) else {}
+    task: Task | None = None
+    for s, msg in decoded_samples(read):
+        if s.stream == "task":
+            task = msg  # type: ignore[assignment]
+    lost = sum(x[1] for x in (parse_lost(body) for topic, _ns, body in read.foreign
+                              if topic == LOST_TOPIC.lstrip("/")) if x is not None)
+    return {"reason": str(md.get("close_reason") or "recovered"), "frames": str(len(traj.get("sequence") or [])),
+            "late_samples": "0", "lost_samples": str(lost),
+            "rejected_samples": str(sum(1 for s in read.samples if s.stream == REJECTED)),
+            "closed_at": repr(json_path.stat().st_mtime), "task": task.model_dump_json() if task else "",
+            "context": (task.context or "") if task else "", "flags": "close-meta-rebuilt"}
 
 
 @dataclass
@@ -179,6 +276,14 @@ def recent_ends(layout: Layout, max_age: float, now: float | None = None) -> dic
     return out
 
 
+def _int_meta(meta: dict[str, str], name: str) -> int:
+    """An integer metadata value (0 if missing or not a number)."""
+    try:
+        return int(meta.get(name, "0") or 0)
+    except ValueError:
+        return 0
+
+
 def unscored(layout: Layout, scores: ScoreStore) -> Iterator[EpisodeRef]:
     """Closed episodes without any score record (to be announced again)."""
     for ref in layout.iter_closed():
@@ -187,14 +292,18 @@ def unscored(layout: Layout, scores: ScoreStore) -> Iterator[EpisodeRef]:
 
 
 def announcement(layout: Layout, ref: EpisodeRef, source: str) -> EpisodeClosed | None:
-    """The `closed` announcement of an archived episode, rebuilt from its MCAP (without the inline
-    trajectory: workers query it or read the archive). None if the file is unreadable."""
+    """The `closed` announcement of an archived episode, rebuilt from its MCAP (or, while that is being
+    finished, its journal and JSON), without the inline trajectory: workers query it or read the archive.
+    None if the file is unreadable."""
     try:
-        read = read_episode(layout.mcap_path(ref))
+        path = layout.closed_mcap(ref) or layout.mcap_path(ref)
+        read = read_episode(path)
+        if read.trajectory is None and path != layout.mcap_path(ref):  # still being finished: the JSON
+            read.trajectory = json.loads(layout.trajectory_path(ref).read_bytes())
     except Exception as exc:
         log.warning("cannot re-announce %s: %s", ref.name, exc)
         return None
-    close = read.meta.get("socnav.close", {})
+    close = read.meta.get(CLOSE_META, {})
     seq = (read.trajectory or {}).get("sequence") or []
     counts: dict[str, int] = {}
     for s in read.samples:
@@ -207,10 +316,7 @@ def announcement(layout: Layout, ref: EpisodeRef, source: str) -> EpisodeClosed 
         task = None
 
     def num(name: str) -> int:
-        try:
-            return int(close.get(name, "0") or 0)
-        except ValueError:
-            return 0
+        return _int_meta(close, name)
 
     try:
         closed_at = float(close.get("closed_at", "0") or 0)

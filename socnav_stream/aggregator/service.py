@@ -7,10 +7,15 @@ message. Priority items are applied in receive order relative to the samples: a 
 overtake the episode's last samples. Idle timeouts run at the processing position (the receive time of
 the last bulk sample processed while the queue is not empty), so a lagging queue never closes live
 episodes. Bulk-queue overflow is counted and reported as this aggregator's own drop (`queue-full`).
+While this aggregator has no transport at all (`BusService.watch_link`: its router is down), idle and
+robot-lost timeouts are suspended (at most `Rules.outage_grace` s) and restart on reconnection, so what the
+producers' caches recover lands in its episodes (`link_downs` counts outages; status: `link_down`).
 
 Start: subscribe (scores first), then resume the `.active` episodes of the previous run and queue
 re-announcements of unscored ones. Stop: open episodes stay resumable (`.active`), unless
-`close_on_exit` (then they close with reason `shutdown`).
+`close_on_exit` (then they close with reason `shutdown`). Closes are two-phase: the processing thread
+commits (trajectory JSON) and announces; `CloseWorker`, one bounded thread, finishes each MCAP (phase B)
+and is drained on stop.
 """
 
 from __future__ import annotations
@@ -35,6 +40,61 @@ log = logging.getLogger("socnav.aggregator")
 BULK = frozenset(("robot", "humans", "objects"))
 PRIORITY = frozenset(("task", "env", "episode"))
 _KNOWN = 50_000
+
+
+class CloseWorker:
+    """Phase B of episode closes (scene messages, MCAP summary, `.active` -> `.mcap`) on one bounded worker
+    thread: the `closer` of the service's core. Jobs run in order; a full queue blocks the processing thread
+    (back-pressure, nothing dropped); before `start` and after `stop` a job runs inline. `stop` drains it.
+
+    size: jobs waiting at most; name: the thread's name."""
+
+    def __init__(self, size: int = 32, name: str = "socnav-closer") -> None:
+        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=size)
+        self._name = name
+        self._thread: threading.Thread | None = None
+        self.done = 0
+
+    def start(self) -> CloseWorker:
+        """Start the worker thread (once)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+            self._thread.start()
+        return self
+
+    def __call__(self, job: Callable[[], None]) -> None:
+        if self._thread is None:
+            job()
+            return
+        self._jobs.put(job)
+
+    def depth(self) -> int:
+        """Jobs waiting or running."""
+        return self._jobs.unfinished_tasks
+
+    def drain(self) -> None:
+        """Wait until every job submitted so far has run."""
+        self._jobs.join()
+
+    def stop(self) -> None:
+        """Run every queued job, then end the thread; later jobs run inline."""
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._jobs.put(None)
+            thread.join()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                job()
+                self.done += 1
+            except Exception:  # the core's own jobs report their failures; this is a last resort
+                log.exception("close job failed")
+            finally:
+                self._jobs.task_done()
 
 
 def _fleet_of(key_expr: str) -> str:
@@ -63,7 +123,9 @@ class AggregatorService(BusService):
         self.key_exprs = list(key_exprs)
         self.status_keys = ",".join(self.key_exprs)
         self.close_on_exit = close_on_exit
-        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident, on_closed=on_closed)
+        self.closer = CloseWorker(name=f"socnav-{self.ident}-closer")  # phase B of closes, off this thread
+        self.core = Aggregator(archive, self._publish, rules=rules or Rules(), source=self.ident, on_closed=on_closed,
+                               closer=self.closer)
         self.core.counters.update(self.counters)
         self.counters = self.core.counters
         self.catalogue: CatalogueSink | None = None
@@ -80,23 +142,22 @@ class AggregatorService(BusService):
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
         self._order = CausalOrder()  # each robot's messages in the order it sent them, across its streams
         self._order_rx = float("-inf")
+        self._drops_seen = 0  # bulk-queue drops already answered by giving up the gaps they leave
+        self._transports = -1  # transports open (from `watch_link`; -1: not known yet)
+        self._base_hold = self._order.hold
+        self._recover_until: float | None = None  # the reorder buffer's long hold ends then (see `_link`)
+        self._waiting_at = float("-inf")
+        self.counters.setdefault("link_downs", 0)
 
     # ------------------------------------------------------------------ declarations
 
     def on_start(self) -> None:
         """Subscribe (scores before anything is announced), then resume the previous run's episodes."""
-        pri = self.sample_callback("control", priority=True, order=True)
         scores = self.sample_callback("score", priority=True)
-        bulk = self.sample_callback("sample", order=True)
-
-        def route(sample: Any) -> None:  # enqueue only: the leaf decides the queue
-            leaf = str(sample.key_expr).rsplit("/", 1)[-1]
-            if leaf in BULK:
-                bulk(sample)
-            elif leaf in PRIORITY:
-                pri(sample)
-            elif leaf == "score":
-                scores(sample)
+        # enqueue only: the leaf decides the kind and the queue
+        route = self.routing_callback({**dict.fromkeys(BULK, ("sample", False, True)),
+                                       **dict.fromkeys(PRIORITY, ("control", True, True)),
+                                       "score": ("score", True, False)})
 
         for kx in self.key_exprs:
             fleet = _fleet_of(kx)
@@ -106,6 +167,8 @@ class AggregatorService(BusService):
             self.subscribe_advanced(kx, callback=route, history_age=self.history_age)
             self.queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory", "query")
         self.watch_liveliness(keys.alive("robot", "**"))
+        self.watch_link()  # no transport at all (router down): timeouts wait, the caches recover the gap
+        self.closer.start()
         if self.catalogue is not None:
             self.catalogue.start()
         fleets = {_fleet_of(kx) for kx in self.key_exprs}
@@ -119,16 +182,26 @@ class AggregatorService(BusService):
                 self._fetch(f"{keys.ROOT}/{_fleet_of(kx)}/*/{s}")
 
     def on_stop(self) -> None:
-        """Apply what is still held (ordering buffer, control hold), then leave open episodes resumable (or
-        close them)."""
-        held = self._order.drain()
-        if held:
-            self.handle_batch(held)
+        """Leave open episodes resumable (or, with `close_on_exit`, apply everything held and close them).
+
+        Items the ordering buffer still holds behind a gap are not applied when a restart may follow: the
+        gap could be filled by the producers' caches, and applying them now would close episodes with
+        samples counted lost that the next run would have recovered. They stay in the producers' caches (the
+        next run fetches them as history); what a cache no longer holds shows up there as a reported gap."""
+        if self.close_on_exit:
+            held = self._order.drain()
+            if held:
+                self.handle_batch(held)
+        elif self._order.waiting():
+            log.info("stopping with %d item(s) held for ordering; left to the producers' caches for the next run",
+                     self._order.waiting())
         self._release(float("inf"))
         if self.close_on_exit:
             self.core.shutdown("shutdown")
         else:
             self.core.suspend()
+        log.info("stopped; counters: %s", ", ".join(f"{k}={v}" for k, v in sorted(self.core.counters.items()) if v))
+        self.closer.stop()  # every committed close finished (final .mcap) before exit
         if self.catalogue is not None:
             self.catalogue.stop()
         self._fetches.put(None)
@@ -169,14 +242,20 @@ class AggregatorService(BusService):
 
     def _arrange(self, batch: Sequence[Inbound]) -> list[Inbound]:
         """The batch (plus held items now due) in each robot's send order (`bus.advanced.CausalOrder`); a
-        reported miss releases what waits behind that robot's gap. Receive times are made non-decreasing
-        along that order, so the control hold below keeps it."""
+        reported miss releases what waits behind that robot's gap, and so does a drop by this service's own
+        full bulk queue for every gap (a dropped sample never comes back: waiting `hold` s for it would only
+        stall the robots behind it and make the overload worse; the sequence accounting reports it lost).
+        Receive times are made non-decreasing along that order, so the control hold below keeps it."""
         now = time.monotonic()
         ready: list[Inbound] = []
         for item in batch:
             if item.kind == "miss":
                 ready += self._order.give_up(item.key, now)
         ready += self._order.arrange(list(batch), now)
+        dropped = self.queue_dropped("bulk")  # counted before any later sample was queued: seen by now
+        if dropped != self._drops_seen:
+            self._drops_seen = dropped
+            ready += self._order.give_up_all(now)
         for item in ready:
             if isinstance(item.extra, tuple):
                 if item.rx < self._order_rx:
@@ -189,13 +268,20 @@ class AggregatorService(BusService):
         """Apply a batch; control messages in receive order relative to the bulk samples."""
         core = self.core
         batch = self._arrange(batch)
+        handle, held, known = core.handle_sample, self._held, self._known
         for item in batch:
             kind = item.kind
-            if kind == "sample":
-                self._release(item.rx)
-                self._bulk_pos = item.rx
-                self._safe(core.handle_sample, item.key, item.payload, item.rx, item.rx_ns)
-                self._maybe_fetch(item.key)
+            if kind == "sample":  # the hot path, inlined: `_release`, `_safe(handle, ...)`, `_maybe_fetch`
+                rx, key = item.rx, item.key
+                if held:
+                    self._release(rx)
+                self._bulk_pos = rx
+                try:
+                    handle(key, item.payload, rx, item.rx_ns)
+                except Exception:  # a bug must not stop the service
+                    self._internal_error(handle)
+                if key[:key.rfind("/")] not in known:
+                    self._maybe_fetch(key)
             elif kind == "control":
                 self._held.append(item)
             elif kind == "score":
@@ -208,7 +294,9 @@ class AggregatorService(BusService):
                     if kind == "lost":
                         self._safe(core.robot_lost, parts[3], parts[4], item.rx)
                     else:
-                        self._safe(core.robot_alive, parts[3], parts[4])
+                        self._safe(core.robot_alive, parts[3], parts[4], item.rx)
+            elif kind == "link":  # extra: transports open now; 0 = cut off from the bus
+                self._safe(self._link, int(item.extra), item.rx)
             elif kind == "miss":  # the transport gave up on `extra` samples of a publisher (key)
                 self._safe(self._miss, item.key, item.extra)
             elif kind == "query":
@@ -220,6 +308,7 @@ class AggregatorService(BusService):
                 self._release(float("inf"))
                 reason, done = item.extra
                 self._safe(core.shutdown, reason)
+                self.closer.drain()  # "done" means every MCAP is final
                 done.set()
         if self.queue_depth("bulk") == 0:
             self._release(float("inf"))
@@ -266,10 +355,35 @@ class AggregatorService(BusService):
         if data is not None:
             request.reply(keys.trajectory(parsed.fleet, parsed.robot, parsed.episode), data)
 
+    def _link(self, n: int, rx: float) -> None:
+        """`n` transports open at `rx` (0: cut off from the bus). While the link is down and for
+        `outage_grace` s after it returns, the reorder buffer waits up to `outage_grace` s for a gap instead
+        of its usual 3 s: the caches' recovery after an outage is a burst that can take longer, and giving up
+        early would let an `end` overtake its episode's recovered samples."""
+        was_down = self.core.machine.link_down_at is not None
+        self._transports = n
+        grace = self.core.rules.outage_grace
+        if n == 0:
+            self.core.link_down(rx)
+            self._order.hold = max(self._base_hold, grace)
+            self._recover_until = None
+        else:
+            self.core.link_up(rx)
+            if was_down:
+                self._recover_until = rx + grace
+
     def tick(self, now: float) -> None:
         """Timeouts at the processing position, flushing, gap reports and re-announcements."""
+        if self._recover_until is not None and now >= self._recover_until:
+            self._order.hold, self._recover_until = self._base_hold, None
         if self._order.waiting():
             self.handle_batch([])  # items held for a gap or a new robot's history that are now due
+            if self._order.waiting() and now - self._waiting_at >= 0.2:
+                self._waiting_at = now  # robots whose samples wait for a gap are sending: not idle
+                for src, rx in self._order.holding().items():
+                    parts = src.split("/")
+                    if len(parts) == 3:
+                        self.core.robot_waiting(parts[1], parts[2], rx)
         caught_up = self.queue_depth("bulk") == 0 and not self._held
         self.core.tick(now if caught_up else min(now, self._bulk_pos))
 
@@ -281,7 +395,10 @@ class AggregatorService(BusService):
         counters["memory_bytes"] = self.core.memory
         counters["robots_tracked"] = len(self.core.robots)
         counters["pending_announcements"] = len(self.core.pending)
+        counters["closes_finishing"] = self.closer.depth()
         counters["queue_depth_priority"] = self.queue_depth("priority")
+        counters["link_transports"] = self._transports
+        counters["link_down"] = int(self.core.machine.link_down_at is not None)
         return ServiceStatus(role="aggregator", id=self.ident, t=time.time(), queue_depth=self.queue_depth(),
                              queue_capacity=self.queue_capacity(), open_episodes=self.core.open_episodes(),
                              counters=counters, lag_s=lag, keys=self.status_keys)

@@ -19,9 +19,16 @@ files for that robot on any day: a reused id (a robot counting its runs from 1 a
 
 Crash safety: an open episode is written unchunked to its `.active` journal, handed to the OS at least
 every `flush_interval` s (a kill -9 loses at most that); every value is checked before any byte of its
-record is written (`ArchiveError` names the field), so the journal is always a readable prefix. Close:
-attachment + metadata + summary, fsync, trajectory JSON by temp file + rename, then `.active` → `.mcap`.
-Recovery (`Layout.iter_active`) sees only regular files of its own naming; a bad entry is skipped.
+record is written (`ArchiveError` names the field), so the journal is always a readable prefix. Close, in
+two phases: (A, `EpisodeWriter.commit`) the `socnav.close` metadata is appended to the journal and handed to
+the OS, then the trajectory JSON is written by temp file + fsync + rename: the JSON is the commit point, the
+episode is closed from then on (`Layout.committed`); (B, `EpisodeWriter.finalize`, possibly moments later
+on another thread) scene messages + trajectory attachment + summary, fsync, then `.active` → `.mcap`.
+Between the two, `Layout.closed_mcap` gives the journal (read the trajectory from the JSON) and
+`Layout.iter_closed` does not list the episode yet. A journal whose JSON exists is a committed close:
+recovery finishes its MCAP (the JSON's bytes as attachment; the close metadata from the journal, else
+rebuilt from the JSON) and never resumes it. Recovery (`Layout.iter_active`) sees only regular files of
+its own naming; a bad entry is skipped.
 
 Immutable: a `.mcap` and its `.json` are never rewritten after close. Scores (and later facts) live in
 score records (`scores.ScoreStore`) and the catalogue, never in the MCAP. No lock files are used.

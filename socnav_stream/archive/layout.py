@@ -259,12 +259,50 @@ class Layout:
                 return ref
         return None
 
-    def iter_closed(self) -> Iterator[EpisodeRef]:
-        """Closed episodes (a final `.mcap` exists), sorted by fleet, robot, day, episode. The trajectory
-        JSON exists too unless the episode was closed without one."""
-        for ref, name in self._walk():
-            if name.endswith(MCAP_SUFFIX) and name == f"{ref.episode}{MCAP_SUFFIX}":
-                yield ref
+    def committed(self, ref: EpisodeRef) -> bool:
+        """Whether `ref` is closed: its trajectory JSON (the commit point of a close) exists. Its MCAP may still
+        be the `.active` journal for a moment (phase B of the close) or until the next start finishes it."""
+        return self.trajectory_path(ref).is_file()
+
+    def closed_mcap(self, ref: EpisodeRef) -> Path | None:
+        """The MCAP to read of a closed episode: the final `.mcap`; for a committed episode whose MCAP is
+        still being finished, its journal (`.active`, or `.active.recovering` while recovery finishes it;
+        a readable prefix without the scene messages or the attachment: take the trajectory from the
+        JSON); None if `ref` is not closed. A rename racing this call is covered by looking again."""
+        final = self.mcap_path(ref)
+        for _ in range(2):
+            if final.is_file():
+                return final
+            if not self.committed(ref):
+                return None
+            for journal in (self.active_path(ref), self.recovering_path(ref)):
+                if journal.is_file():
+                    return journal
+        return final if final.is_file() else None
+
+    def iter_closed(self, *, finishing: bool = False) -> Iterator[EpisodeRef]:
+        """Closed episodes with a final `.mcap`, sorted by fleet, robot, day, episode. The trajectory JSON
+        exists too unless the episode was closed without one. An episode committed moments ago whose MCAP
+        is still being finished is listed once it is final, or at once with `finishing=True` (then read it
+        through `closed_mcap`)."""
+        group: EpisodeRef | None = None
+        names: set[str] = set()
+        for ref, name in self._walk():  # sorted: an episode's files come together
+            if ref != group:
+                if group is not None and self._closed_in(group, names, finishing):
+                    yield group
+                group, names = ref, set()
+            names.add(name)
+        if group is not None and self._closed_in(group, names, finishing):
+            yield group
+
+    @staticmethod
+    def _closed_in(ref: EpisodeRef, names: set[str], finishing: bool) -> bool:
+        e = ref.episode
+        if f"{e}{MCAP_SUFFIX}" in names:
+            return True
+        return finishing and f"{e}{JSON_SUFFIX}" in names and bool(
+            {f"{e}{ACTIVE_SUFFIX}", f"{e}{RECOVERING_SUFFIX}"} & names)
 
     def iter_active(self) -> Iterator[Path]:
         """Leftover journals: regular files named `<episode>.mcap.active` in a valid fleet/robot/day
@@ -279,7 +317,19 @@ class Layout:
             if name == f"{ref.episode}{RECOVERING_SUFFIX}":
                 yield self.recovering_path(ref)
 
-    def _walk(self) -> Iterator[tuple[EpisodeRef, str]]:
+    def iter_rejected(self) -> Iterator[tuple[EpisodeRef, Path]]:
+        """(ref, path) of every not-archived episode's record (`<day>/.rejected/<episode>.json`)."""
+        for fleet, robot, day in self._day_dirs():
+            folder = day / REJECTED_DIR
+            if not folder.is_dir():
+                continue
+            for entry in sorted(_files(folder), key=lambda e: e.name):
+                episode = entry.name[:-len(JSON_SUFFIX)]
+                if entry.name.endswith(JSON_SUFFIX) and _valid(episode, "episode") is not None:
+                    yield self.ref(fleet, robot, day.name, episode), Path(entry.path)
+
+    def _day_dirs(self) -> Iterator[tuple[str, str, Path]]:
+        """(fleet, robot, day directory) of every valid fleet/robot/day directory."""
         for fleet in _dirs(self.root):
             if _valid(fleet.name, "fleet") is None:
                 continue
@@ -287,11 +337,13 @@ class Layout:
                 if _valid(robot.name, "robot") is None:
                     continue
                 for day in _dirs(Path(robot.path)):
-                    if _DAY.fullmatch(day.name) is None:
-                        continue
-                    found = [(ref, entry.name) for entry in _files(Path(day.path))
-                             if (ref := self.parse(Path(entry.path))) is not None]
-                    yield from sorted(found, key=lambda item: (item[0].episode, item[1]))
+                    if _DAY.fullmatch(day.name) is not None:
+                        yield fleet.name, robot.name, Path(day.path)
+
+    def _walk(self) -> Iterator[tuple[EpisodeRef, str]]:
+        for _fleet, _robot, day in self._day_dirs():
+            found = [(ref, entry.name) for entry in _files(day) if (ref := self.parse(Path(entry.path))) is not None]
+            yield from sorted(found, key=lambda item: (item[0].episode, item[1]))
 
     # ------------------------------------------------------------------ creating
 

@@ -33,6 +33,9 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+_PACK_MESSAGE = _MESSAGE.pack
+_MESSAGE_SIZE = _MESSAGE.size
+_OP_MESSAGE = int(Opcode.MESSAGE)
 MAX_CHANNELS = 65535
 
 
@@ -87,11 +90,11 @@ class McapFile:
         """Write one message record (values already checked: u16, u64, u64, u32)."""
         n = len(data)
         buf = self.buf
-        buf += _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIXED + n, channel_id, sequence, log_time, publish_time)
+        buf += _PACK_MESSAGE(_OP_MESSAGE, _MESSAGE_FIXED + n, channel_id, sequence, log_time, publish_time)
         buf += data
-        self.pos += _MESSAGE.size + n
+        self.pos += _MESSAGE_SIZE + n
         self._counts[channel_id] += 1
-        if self._messages == 0 or log_time < self._start:
+        if log_time < self._start or not self._messages:
             self._start = log_time
         if log_time > self._end:
             self._end = log_time

@@ -3,9 +3,12 @@
 Crash safety: records are written unchunked and handed to the OS at least every `flush_interval`
 seconds (0: after every sample), so a kill -9 loses at most that interval; whatever reached the file is
 a readable prefix (`reader.read_episode` stops at a cut record). Every value is checked before a byte of
-its record is written, so a bad value raises `ArchiveError` and never leaves half a record. On close:
-trajectory attachment, scene messages, close metadata, summary; fsync; the JSON is written (temp file +
-rename), then `.active` is renamed to `.mcap`. The MCAP is never opened for writing again.
+its record is written, so a bad value raises `ArchiveError` and never leaves half a record. A close has
+two phases: `commit` (close metadata appended to the journal and handed to the OS, then the trajectory
+JSON by temp file + fsync + rename: the commit point) and `finalize` (scene messages, trajectory
+attachment, summary, fsync, `.active` renamed to `.mcap`), which may run later on another thread; a
+kill between them leaves a committed journal that recovery finishes. The MCAP is final once and never
+opened for writing again.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from socnav_stream.wire.messages import STREAM_MODELS
 PROFILE = "socnav"
 LIBRARY = "socnav-stream"
 TRAJECTORY_ATTACHMENT = "trajectory.json"
+CLOSE_META = "socnav.close"
+"""Metadata record of the close (reason, counts, closed_at, task, ...), appended to the journal at commit."""
 REJECTED = "rejected"
 """Channel `/rejected`: payloads that failed validation, as the raw bytes received (no schema)."""
 REJECTED_INFO = "rejected/info"
@@ -148,6 +153,16 @@ class _Sink:
     def close(self) -> None:
         self.suspend()
 
+    def write_final(self) -> None:
+        """Append what is buffered through a private descriptor (not the pool's: this may run on another
+        thread than the open writers'), fsync, close."""
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        try:
+            self._write_out(fd)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
 
 class EpisodeWriter:
     """The MCAP of one open episode, written to its `.active` journal and made final by `close`.
@@ -177,6 +192,9 @@ class EpisodeWriter:
         self.rejected_dropped = 0
         self.rejected_dropped_bytes = 0
         self.closed = False
+        self.committed = False
+        self.finalized = False
+        self._attachment: bytes | None = None
         base = {"fleet": ref.fleet, "robot": ref.robot, "episode": ref.episode, "day": ref.day,
                 "opened_at": repr(self.opened_at)}
         extra = _check_meta(meta or {}, "meta")
@@ -369,41 +387,75 @@ class EpisodeWriter:
 
     def close(self, trajectory: bytes | dict[str, Any] | None, meta: Mapping[str, str],
               extra_messages: Iterable[ForeignMessage] = ()) -> tuple[Path, Path | None]:
-        """Finish the episode: attach the trajectory, add `extra_messages` and the `socnav.close`
-        metadata, write the summary, fsync, write the trajectory JSON, rename `.active` to `.mcap`.
+        """Finish the episode in one go: `commit` then `finalize` (see both).
 
         trajectory: its JSON bytes (or a dict), None for an episode archived without one; meta: close
         metadata (strings); extra_messages: ForeignMessage tuples. Returns (mcap path, json path or None)."""
+        self._live()
+        messages = list(extra_messages)
+        pending: dict[str, tuple[str, str]] = {}
+        for m in messages:  # every check before a byte is written
+            self._check_foreign(m, pending)
+        json_path = self.commit(trajectory, meta)
+        return self.finalize(messages), json_path
+
+    def commit(self, trajectory: bytes | dict[str, Any] | None, meta: Mapping[str, str], *,
+               write_json: bool = True) -> Path | None:
+        """Phase A of a close, the commit point: the `socnav.close` metadata is appended to the journal and
+        handed to the OS, the descriptor is released, then the trajectory JSON is written (temp file, fsync,
+        rename). From then on the episode is closed (`Layout.committed`), though its MCAP is still the
+        `.active` journal until `finalize`; a kill before `finalize` leaves a journal that recovery finishes.
+
+        trajectory: its JSON bytes (or a dict), None for an episode archived without one (then nothing
+        marks the commit: recovery would resume the journal); meta: close metadata (strings); write_json:
+        False when the JSON already exists (recovery finishing a committed close: its bytes stay as they
+        are and become the attachment). Returns the JSON path (None without a trajectory)."""
         self._live()
         data = None if trajectory is None else (
             trajectory if isinstance(trajectory, bytes) else json.dumps(trajectory, allow_nan=False).encode())
         close_meta = _check_meta(meta, "meta")
         close_meta.setdefault("rejected_bytes", str(self.rejected_bytes))
         close_meta.setdefault("rejected_bytes_dropped", str(self.rejected_dropped_bytes))
+        self.closed = True  # from here on, a failure leaves the journal for recovery, never a second summary
+        try:
+            self._w.add_metadata(CLOSE_META, close_meta)
+            self._sink.flush()  # before the JSON exists (a kill -9 keeps what the OS holds)
+        finally:
+            try:
+                self._sink.close()  # out of the descriptor pool: `finalize` may run on another thread
+            except OSError:
+                pass
+        self._attachment = data
+        json_path = None
+        if data is not None:
+            json_path = self.layout.trajectory_path(self.ref)
+            if write_json:
+                self.layout.write_atomic(json_path, data)
+        self.committed = True
+        return json_path
+
+    def finalize(self, extra_messages: Iterable[ForeignMessage] = ()) -> Path:
+        """Phase B of a close (after `commit`; may run on another thread, the writer's own thread no longer
+        touches it): `extra_messages`, the trajectory attachment, the summary, fsync, then `.active` →
+        `.mcap`. The MCAP is final and never opened for writing again. Returns its path.
+
+        extra_messages: ForeignMessage tuples (e.g. the Foxglove scene channels); one that fails its checks
+        raises ArchiveError before any of them is written (the committed journal stays for recovery)."""
+        if not self.committed or self.finalized:
+            raise ArchiveError(f"episode {self.ref.name}: finalize needs a commit first, and runs once")
+        self.finalized = True
         pending: dict[str, tuple[str, str]] = {}
         checked = [self._check_foreign(m, pending) for m in extra_messages]
         for m in checked:
             self._write_foreign(m)
-        now = time.time_ns()
-        self.closed = True  # from here on, a failure leaves the journal for recovery, never a second summary
-        try:
-            if data is not None:
-                self._w.add_attachment(now, now, TRAJECTORY_ATTACHMENT, "application/json", data)
-            self._w.add_metadata("socnav.close", close_meta)
-            self._w.finish()
-            self._sink.fsync()
-        finally:
-            try:
-                self._sink.close()
-            except OSError:
-                pass
-        json_path = None
-        if data is not None:
-            json_path = self.layout.trajectory_path(self.ref)
-            self.layout.write_atomic(json_path, data)
+        if self._attachment is not None:
+            now = time.time_ns()
+            self._w.add_attachment(now, now, TRAJECTORY_ATTACHMENT, "application/json", self._attachment)
+        self._w.finish()
+        self._sink.write_final()
         final = self.layout.mcap_path(self.ref)
         os.replace(self.path, final)
-        return final, json_path
+        return final
 
     def reject(self, why: str, meta: Mapping[str, str] | None = None) -> Path:
         """End an episode that is not archived (e.g. fewer than 2 frames): the journal is removed and a

@@ -214,7 +214,7 @@ class _Source:
     next: int | None = None  # next counter to release (None: still settling)
     buf: dict[int, tuple[Any, float]] | None = None  # counter -> (item, arrival)
     since: float = 0.0  # when settling began
-    settled: float = float("inf")  # when settling ended: what arrived before waits for no gap
+    settled: float = float("-inf")  # when a miss was reported (`give_up`): what arrived before waits for no gap
 
 
 class CausalOrder:
@@ -226,17 +226,22 @@ class CausalOrder:
     `extra=(instance, counter)`); `arrange` releases each producer's items in counter order, holding items
     behind a gap until it is filled (recovery), a miss is reported for the producer (`give_up`) or `hold`
     seconds pass. A producer seen for the first time (or restarted) is buffered `settle` seconds, so the
-    history a late-joining subscriber fetches is sorted too. Items without a counter pass straight through.
-    An older counter (a duplicate from a history replay) passes through; the sequence check drops it.
+    history a late-joining subscriber fetches is sorted too; a gap among the items of that first `settle`
+    window is waited for up to `history_hold` s (Zenoh delivers a publisher's history when the subscriber's
+    history query completes, which can take seconds on a busy machine or a changing network: giving
+    up sooner would release an episode's `end` before its samples). Items without a counter pass straight
+    through. An older counter (a duplicate from a history replay) passes through; the sequence check drops it.
 
-    hold: longest wait for a gap (s). settle: buffering of a new producer (s). source_of: the producer key
-    of an item (default: its key without the last chunk, i.e. ``socnav/<fleet>/<robot>``).
+    hold: longest wait for a gap (s). settle: buffering of a new producer (s). history_hold: longest wait
+    for a gap among a new producer's first items (s). source_of: the producer key of an item (default: its
+    key without the last chunk, i.e. ``socnav/<fleet>/<robot>``).
     """
 
     def __init__(self, hold: float = 3.0, settle: float = 2.0, max_sources: int = 100_000,
-                 source_of: Callable[[str], str] | None = None) -> None:
+                 source_of: Callable[[str], str] | None = None, history_hold: float = 6.0) -> None:
         self.hold = hold
         self.settle = settle
+        self.history_hold = max(history_hold, hold)
         self.max_sources = max_sources
         self.source_of = source_of or (lambda key: key.rsplit("/", 1)[0])
         self._sources: dict[str, _Source] = {}
@@ -246,7 +251,7 @@ class CausalOrder:
     def arrange(self, items: list[Any], now: float) -> list[Any]:
         """`items` (with `.key`, `.extra`) plus whatever became due, in release order."""
         out: list[Any] = []
-        touched: set[str] = set()
+        touched: dict[str, None] = {}  # in first-touch order: release order is deterministic
         for item in items:
             order = item.extra
             if not (isinstance(order, tuple) and len(order) == 2 and isinstance(order[1], int)):
@@ -263,10 +268,14 @@ class CausalOrder:
             if st.next is not None and counter < st.next:
                 out.append(item)  # older than what was released: a duplicate (or a very late straggler)
                 continue
+            if counter == st.next and not st.buf:  # the next one with nothing held: released at once
+                st.next = counter + 1
+                out.append(item)
+                continue
             if counter not in st.buf:
                 st.buf[counter] = (item, now)
                 self.held += 1
-            touched.add(src)
+            touched[src] = None
         for src in touched:
             self._release(src, now, out)
         if self.held:
@@ -284,6 +293,17 @@ class CausalOrder:
             self._release(self.source_of(key), now, out)
         return out
 
+    def give_up_all(self, now: float) -> list[Any]:
+        """Release what waits behind every producer's gaps now (the subscriber knows they will not be filled,
+        e.g. it dropped samples itself on a full queue); producers still settling keep settling."""
+        out: list[Any] = []
+        if self.held:
+            for src, st in self._sources.items():
+                if st.buf and st.next is not None:
+                    st.settled = now
+                    self._release(src, now, out)
+        return out
+
     def _release(self, src: str, now: float, out: list[Any]) -> None:
         st = self._sources[src]
         buf = st.buf
@@ -292,7 +312,6 @@ class CausalOrder:
             if now - st.since < self.settle:
                 return
             st.next = min(buf) if buf else 0
-            st.settled = now  # the history fetched while settling is complete: its gaps are not waited for
         while buf:
             if st.next in buf:
                 out.append(buf.pop(st.next)[0])
@@ -301,7 +320,8 @@ class CausalOrder:
                 continue
             head = min(buf)
             arrived = buf[head][1]
-            if arrived > st.settled and now - arrived < self.hold:
+            wait = self.history_hold if arrived < st.since + self.settle else self.hold
+            if arrived > st.settled and now - arrived < wait:
                 return  # a gap behind a recent item: wait for the transport to recover it
             self.gaps_given_up += 1
             st.next = head  # the gap is given up: what fills it later passes through as an old counter
@@ -330,3 +350,12 @@ class CausalOrder:
     def waiting(self) -> int:
         """Items held now."""
         return self.held
+
+    def holding(self) -> dict[str, float]:
+        """Producers with items held now → the newest receive time among them (an item's `rx`, else its
+        arrival): the producer is sending, its items wait for a gap (e.g. recovery after an outage)."""
+        out: dict[str, float] = {}
+        for src, st in self._sources.items():
+            if st.buf:
+                out[src] = max(getattr(item, "rx", arrived) for item, arrived in st.buf.values())
+        return out

@@ -20,10 +20,10 @@ What it does, so a service only says *what* it subscribes to and *how* it handle
   rate-limited. **`get(selector, timeout)`** and **`alive_tokens(key_expr)`** query the bus; call them from
   the processing thread (or any thread of yours), never from a Zenoh callback.
 
-Subclass hooks: `on_start()` (declare subscriptions with `subscribe`/`queryable`/`watch_liveliness`; runs
-before the processing thread starts, so nothing is handled before it returns), `handle_batch`/`handle`,
-`tick`, `status`, `on_stop()` (after the thread has drained the queues; the session is still open),
-`on_dropped(queue)` (from the callback thread, O(1)).
+Subclass hooks: `on_start()` (declare subscriptions with `subscribe`/`queryable`/`watch_liveliness`, and
+`watch_link` for this session's own connectivity; runs before the processing thread starts, so nothing is
+handled before it returns), `handle_batch`/`handle`, `tick`, `status`, `on_stop()` (after the thread has
+drained the queues; the session is still open), `on_dropped(queue)` (from the callback thread, O(1)).
 
 A new kind of declaration (e.g. a `zenoh.ext` advanced subscriber) needs only its declare call:
 ``self.declare(declare_advanced_subscriber(self.session, kx, self.sample_callback("sample"), ...))``;
@@ -37,7 +37,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -114,32 +114,46 @@ class _Inbox:
         self.capacity = dict(capacity)
         self.dropped = dict.fromkeys(QUEUES, 0)
         self.closed = False
+        self.takers = 0  # threads waiting in `take` (a put wakes one only then: notify is not free)
+        self.putters = 0  # callbacks blocked in `put` on a full queue
 
     def put(self, item: Inbound, queue: str, *, block: bool = False, force: bool = False) -> bool:
         with self.lock:
             q = self.queues[queue]
-            if not force:
+            if not force and len(q) >= self.capacity[queue]:
                 while block and len(q) >= self.capacity[queue] and not self.closed:
-                    self.not_full.wait(0.5)
+                    self.putters += 1
+                    try:
+                        self.not_full.wait(0.5)
+                    finally:
+                        self.putters -= 1
                 if len(q) >= self.capacity[queue]:
                     self.dropped[queue] += 1
                     return False
             q.append(item)
-            self.not_empty.notify()
+            if self.takers:
+                self.not_empty.notify()
             return True
 
     def take(self, max_items: int, timeout: float) -> list[Inbound]:
         with self.lock:
             pri, bulk = self.queues["priority"], self.queues["bulk"]
             if not pri and not bulk and not self.closed and timeout > 0:
-                self.not_empty.wait(timeout)
-            out: list[Inbound] = []
-            while pri and len(out) < max_items:
-                out.append(pri.popleft())
-            took_bulk = bool(bulk) and len(out) < max_items
-            while bulk and len(out) < max_items:
-                out.append(bulk.popleft())
-            if took_bulk:
+                self.takers += 1
+                try:
+                    self.not_empty.wait(timeout)
+                finally:
+                    self.takers -= 1
+            if not pri and len(bulk) <= max_items:  # the common case under load: everything in one go
+                out = list(bulk)
+                bulk.clear()
+            else:
+                out = []
+                while pri and len(out) < max_items:
+                    out.append(pri.popleft())
+                while bulk and len(out) < max_items:
+                    out.append(bulk.popleft())
+            if self.putters:
                 self.not_full.notify_all()
             return out
 
@@ -227,14 +241,30 @@ class BusService:
         order: set `Inbound.extra` to the producer's (instance, counter) order attachment, or None
             (`bus.advanced.CausalOrder` restores the send order across streams from it).
         """
-        queue = "priority" if priority else "bulk"
-        block = self.on_full == "block" and not priority
+        return self.routing_callback({"": (kind, priority, order)})
+
+    def routing_callback(self, routes: Mapping[str, tuple[str, bool, bool]]) -> Callable[[Any], None]:
+        """One enqueue-only callback for samples of several kinds, chosen by the last chunk of their key.
+
+        routes: leaf -> (kind, priority, order) as in `sample_callback`; the leaf "" matches every key
+            (alone); samples whose leaf has no route are ignored.
+        """
         from socnav_stream.bus.advanced import read_order
 
+        put, monotonic, time_ns = self._inbox.put, time.monotonic, time.time_ns
+        table = {leaf: (kind, "priority" if pri else "bulk", self.on_full == "block" and not pri, order)
+                 for leaf, (kind, pri, order) in routes.items()}
+        anything = table.get("") if len(table) == 1 else None
+
         def on_sample(sample: Any) -> None:
-            item = Inbound(kind, str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time_ns(),
+            key = str(sample.key_expr)
+            route = anything or table.get(key[key.rfind("/") + 1:])
+            if route is None:
+                return
+            kind, queue, block, order = route
+            item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(),
                            read_order(sample) if order else None)
-            if not self._inbox.put(item, queue, block=block):
+            if not put(item, queue, block=block):
                 self._count_drop(queue)
 
         return on_sample
@@ -306,6 +336,37 @@ class BusService:
                 self._count_drop("priority")
 
         self.declare(self.session.liveliness().declare_subscriber(key_expr, on_token, history=history))
+
+    def watch_link(self, kind: str = "link") -> bool:
+        """Watch this session's own connectivity: each transport opened or closed (to a router or peer)
+        becomes an `Inbound(kind, remote zid, b"", extra=<transports open now>)` on the priority queue, so
+        ``extra == 0`` means this service is cut off from the bus (e.g. its router is down). The transports
+        open when the watch starts are reported too. False (nothing declared) for a session without
+        transport events (a process-local stand-in).
+
+        kind: the `Inbound.kind` of the items.
+        """
+        declare = getattr(getattr(self.session, "info", None), "declare_transport_events_listener", None)
+        if declare is None:
+            return False
+        import zenoh
+
+        delete = zenoh.SampleKind.DELETE
+        open_zids: set[str] = set()  # remote zids with an open transport
+        lock = threading.Lock()
+
+        def on_event(event: Any) -> None:
+            zid = str(event.transport.zid)
+            with lock:
+                if event.kind == delete:
+                    open_zids.discard(zid)
+                else:
+                    open_zids.add(zid)
+                n = len(open_zids)
+            self.post(kind, n, key=zid)
+
+        self.declare(declare(on_event, history=True))
+        return True
 
     def declare(self, declaration: Any) -> Any:
         """Keep `declaration` (anything with `undeclare()`) to undeclare it on stop; returns it."""
@@ -445,9 +506,13 @@ class BusService:
         try:
             fn(*args)
         except Exception:  # a bug must not stop the service: log it (rate-limited) and go on
-            self.counters["internal_errors"] += 1
-            self._throttle(f"internal:{getattr(fn, '__name__', fn)}", logging.ERROR, "%s: internal error in %s",
-                           self.ident, getattr(fn, "__name__", "a handler"), exc_info=True)
+            self._internal_error(fn)
+
+    def _internal_error(self, fn: Callable[..., Any]) -> None:
+        """Count and log (rate-limited, with the traceback being handled) an exception that `fn` raised."""
+        self.counters["internal_errors"] += 1
+        self._throttle(f"internal:{getattr(fn, '__name__', fn)}", logging.ERROR, "%s: internal error in %s",
+                       self.ident, getattr(fn, "__name__", "a handler"), exc_info=True)
 
     def _count_drop(self, queue: str) -> None:
         self.counters["queue_dropped"] = sum(self._inbox.dropped.values())
@@ -475,6 +540,10 @@ class BusService:
             self._throttle("status", logging.ERROR, "%s: status() failed", self.ident, exc_info=True)
             return
         self.publish(keys.status(self.role, self.ident), encode(st))
+
+    def queue_dropped(self, queue: str) -> int:
+        """Items `queue` dropped so far (counted before any later item is queued)."""
+        return self._inbox.dropped[queue]
 
     def queue_depth(self, queue: str | None = None) -> int:
         """Items waiting in `queue` ("priority" or "bulk"), or in both."""

@@ -86,11 +86,14 @@ def validate_input(path: str | os.PathLike[str], strict: bool = False) -> Any:
 
 def load_episode_input(path: str | os.PathLike[str]) -> Any:
     """`features.fast.load_episode` (what `socnav score` reads) for a `.json` or `.mcap` file."""
-    from socnav_stream.features.fast import load_episode, parse_episode
+    from socnav_stream.features.fast import parse_episode, read_episode_bytes
 
-    if not is_mcap(path):
-        return load_episode(path)
-    return parse_episode(json.dumps(mcap_trajectory(path)).encode(), os.fspath(path))
+    name = os.fspath(path)
+    if not name.endswith((".mcap", ".mcap.active", ".mcap.active.recovering")):
+        data = read_episode_bytes(path)  # one read: the MCAP magic is checked on the bytes (as `is_mcap` does)
+        if data[:5] != MCAP_MAGIC:
+            return parse_episode(data, name)
+    return parse_episode(json.dumps(mcap_trajectory(path)).encode(), name)
 
 
 # ---------------------------------------------------------------- parsing helpers
@@ -206,9 +209,10 @@ def _resolve_episode(ident: str, archive: str | None, url: str | None) -> Path:
     parts = ident.strip("/").split("/")
     if len(parts) in (3, 4):
         ref = layout.find(parts[0], parts[1], parts[-1])
-        if ref is None or not layout.mcap_path(ref).is_file():
+        mcap = layout.closed_mcap(ref) if ref is not None else None  # the journal while it is being finished
+        if mcap is None:
             raise CatalogueError(f"{ident}: no closed episode with this id in {archive}")
-        return Path(layout.mcap_path(ref))
+        return Path(mcap)
     if len(parts) != 1:
         raise CatalogueError(f"{ident}: give an MCAP file, EPISODE, FLEET/ROBOT/EPISODE or FLEET/ROBOT/DAY/EPISODE")
     cat = _open_catalogue(archive, url)
@@ -224,9 +228,10 @@ def _resolve_episode(ident: str, archive: str | None, url: str | None) -> Path:
     if len(rows) > 1:
         raise CatalogueError(f"{ident} is ambiguous: {', '.join(r.name for r in rows[:10])} (give FLEET/ROBOT/{ident})")
     ref = layout.find(rows[0].fleet, rows[0].robot, rows[0].episode)
-    if ref is None or not layout.mcap_path(ref).is_file():
+    mcap = layout.closed_mcap(ref) if ref is not None else None
+    if mcap is None:
         raise CatalogueError(f"{rows[0].name} is catalogued but its MCAP is gone (run `socnav catalogue rebuild`)")
-    return Path(layout.mcap_path(ref))
+    return Path(mcap)
 
 
 def episode_summary(path: Path, archive: str | None = None) -> dict[str, Any]:
@@ -263,6 +268,9 @@ def episode_summary(path: Path, archive: str | None = None) -> dict[str, Any]:
         if ref is not None:
             traj = layout.trajectory_path(ref)
             out["trajectory_file"] = {"path": str(traj), "size": traj.stat().st_size} if traj.is_file() else None
+            if path.name != layout.mcap_path(ref).name and traj.is_file():  # committed, MCAP being finished
+                out["finishing"] = True
+                out["error"] = "closed; its MCAP is being finished (this is the journal; trajectory: the JSON)"
             out["scores"] = ScoreStore(layout).get(ref)
     return out
 

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from socnav_stream.features.arrays import episode_arrays
 from socnav_stream.features.steps import FRAME_THRESHOLD, Mode, Steps, compute_steps, wrap
-from socnav_stream.spec.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from socnav_stream.spec.trajectory import Trajectory
 
 
 @dataclass(frozen=True)

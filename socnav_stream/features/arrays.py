@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from socnav_stream.errors import EpisodeRejected
-from socnav_stream.spec.trajectory import Trajectory
+
+if TYPE_CHECKING:  # the pydantic models are not needed (nor imported) to score bytes
+    from socnav_stream.spec.trajectory import Trajectory
 
 CIRCLE, RECTANGLE = 0, 1
 

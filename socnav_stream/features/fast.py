@@ -33,7 +33,6 @@ import numpy as np
 
 from socnav_stream.errors import UnreadableFileError
 from socnav_stream.features.arrays import CIRCLE, RECTANGLE, EpisodeArrays, episode_arrays
-from socnav_stream.spec.reading import trajectory_from_bytes
 
 PathLike = str | os.PathLike[str]
 
@@ -49,6 +48,7 @@ _BOM = b"\xef\xbb\xbf"
 _DIGIT_LIMIT = sys.get_int_max_str_digits()
 _DIGITS = bytes(49 if 48 <= i <= 57 else 48 for i in range(256))  # digit -> b"1", anything else -> b"0"
 _LONG_RUN = b"1" * (_DIGIT_LIMIT + 1) if _DIGIT_LIMIT else b""
+_PROBE = 32  # bytes either side of a probe (Python's smallest digit limit is 640)
 
 
 class _Shape(msgspec.Struct, gc=False):
@@ -143,11 +143,26 @@ class ParsedEpisode:
     fast: bool = True
 
 
+def _long_digit_run(data: bytes) -> bool:
+    """Whether `data` holds a run of more than `_DIGIT_LIMIT` digits.
+
+    Such a run covers a multiple of `_DIGIT_LIMIT`, so only those positions are probed: a probe whose digit
+    run ends within `_PROBE` bytes on both sides is short; anything else gets the full C-speed scan of the
+    bytes (a regex is 30x slower)."""
+    for p in range(0, len(data), _DIGIT_LIMIT):
+        if 48 <= data[p] <= 57:
+            window = data[max(0, p - _PROBE):p + _PROBE + 1].translate(_DIGITS)
+            mid = min(p, _PROBE)
+            if (p > _PROBE and b"0" not in window[:mid]) or (p + _PROBE < len(data) and b"0" not in window[mid:]):
+                return _LONG_RUN in data.translate(_DIGITS)
+    return False
+
+
 def fast_episode(data: bytes) -> ParsedEpisode | None:
     """The shortcut alone: the episode of plainly valid, canonical JSON bytes, or None to defer to pydantic."""
     if data.startswith(_BOM):
         data = data[3:]
-    if _LONG_RUN and _LONG_RUN in data.translate(_DIGITS):  # a C-speed scan (a regex is 30x slower)
+    if _LONG_RUN and _long_digit_run(data):
         return None
     if not data.isascii():  # msgspec does not check the UTF-8 of strings it skips
         try:
@@ -205,17 +220,14 @@ def fast_episode(data: bytes) -> ParsedEpisode | None:
 def _pad(columns: list[list[float]], counts: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """Per-entity columns (flat over frames) + per-frame counts -> (N, max count, width) array and mask."""
     n, width = len(counts), len(columns)
-    c = np.asarray(counts, dtype=np.int64)
-    m = int(c.max()) if n else 0
+    m = max(counts) if n else 0
+    total = len(columns[0])
+    if total == n * m:  # the same number in every frame (none included): a reshape, no scatter
+        rows = np.array(columns, dtype=float).reshape(width, n, m)
+        return np.ascontiguousarray(rows.transpose(1, 2, 0)), np.ones((n, m), dtype=bool)
+    mask = np.arange(m) < np.asarray(counts, dtype=np.int64)[:, None]
     out = np.zeros((n, m, width))
-    mask = np.zeros((n, m), dtype=bool)
-    total = int(c.sum())
-    if total:
-        rows = np.array(columns, dtype=float).reshape(width, total).T
-        frame = np.repeat(np.arange(n), c)
-        slot = np.arange(total) - np.repeat(np.cumsum(c) - c, c)
-        out[frame, slot] = rows
-        mask[frame, slot] = True
+    out[mask] = np.array(columns, dtype=float).reshape(width, total).T  # row-major: frame by frame, in order
     return out, mask
 
 
@@ -230,16 +242,21 @@ def parse_episode(data: bytes, name: str = "<input>") -> ParsedEpisode:
     fast = fast_episode(data)
     if fast is not None:
         return fast
+    from socnav_stream.spec.reading import trajectory_from_bytes  # the pydantic path, only when needed
+
     traj = trajectory_from_bytes(data, name)
     return ParsedEpisode(episode_arrays(traj), traj.context_description, traj.label, False)
 
 
-def load_episode(path: PathLike) -> ParsedEpisode:
-    """`parse_episode` of a file; unreadable files raise the `UnreadableFileError` `read_trajectory` raises."""
-    name = os.fspath(path)
+def read_episode_bytes(path: PathLike) -> bytes:
+    """A trajectory file's bytes; raises the `UnreadableFileError` `read_trajectory` raises when it cannot."""
     try:
         with open(path, "rb") as fh:
-            data = fh.read()
+            return fh.read()
     except OSError as exc:
-        raise UnreadableFileError(f"{name}: cannot read: {exc.strerror or exc}") from None
-    return parse_episode(data, name)
+        raise UnreadableFileError(f"{os.fspath(path)}: cannot read: {exc.strerror or exc}") from None
+
+
+def load_episode(path: PathLike) -> ParsedEpisode:
+    """`parse_episode` of a file; unreadable files raise the `UnreadableFileError` `read_trajectory` raises."""
+    return parse_episode(read_episode_bytes(path), os.fspath(path))

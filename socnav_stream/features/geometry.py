@@ -85,24 +85,32 @@ def walls_polygon_distance(walls: np.ndarray, cx: np.ndarray, cy: np.ndarray, r:
     side = ((bx - ax) * (cye - ay) - (by - ay) * (cxe - ax)) / safe
     line = np.abs(side)
     uc = ((cxe - ax) * ex + (cye - ay) * ey) / safe_ee
-    best = np.full(line.shape, np.inf)
-    exact = np.zeros(line.shape, dtype=bool)  # the furthest-reaching vertex projects inside the wall
-    u_top = np.zeros(line.shape)  # where that vertex projects, along the wall
-    left = side > 0
-    for sign, on_side in ((1.0, left), (-1.0, ~left)):
+    # per wall (1, W) and side of the wall: the two vertices closest to the normal towards the line, their
+    # reach towards it and their step along the wall per unit radius; each (step, wall) pair then takes the
+    # values of the side its centre is on (the other side's vertices can never be nearest)
+    per_side = []
+    for sign in (1.0, -1.0):
         nx, ny = sign * ey / safe, -sign * ex / safe  # unit normal from c towards the line on that side
         k0 = np.floor(np.mod(np.arctan2(ny, nx), 2.0 * np.pi) / _SECTOR).astype(np.int64)
         ks = (k0 % N_VERTS, (k0 + 1) % N_VERTS)
         reaches = [_UX[k] * nx + _UY[k] * ny for k in ks]  # per wall, unit radius
-        top = np.where(reaches[0] >= reaches[1], 0, 1)
-        for j, k in enumerate(ks):
-            along = (_UX[k] * ex + _UY[k] * ey) / safe_ee
-            u = uc + re * along
-            ok = on_side & (length > 0) & (u >= 0.0) & (u <= 1.0)
-            best = np.where(ok, np.minimum(best, np.maximum(0.0, line - re * reaches[j])), best)
-            is_top = on_side & (top == j)
-            exact |= ok & is_top
-            u_top = np.where(is_top, u, u_top)
+        alongs = [(_UX[k] * ex + _UY[k] * ey) / safe_ee for k in ks]
+        per_side.append((reaches, alongs, reaches[0] >= reaches[1]))
+    (reach_l, along_l, first_l), (reach_r, along_r, first_r) = per_side
+    left = side > 0
+    first_top = np.where(left, first_l, first_r)  # the furthest-reaching vertex is vertex 0 of the two
+    has_length = length > 0
+    best = np.full(line.shape, np.inf)
+    exact = np.zeros(line.shape, dtype=bool)  # the furthest-reaching vertex projects inside the wall
+    u_top = np.zeros(line.shape)  # where that vertex projects, along the wall
+    for j in (0, 1):
+        u = uc + re * np.where(left, along_l[j], along_r[j])
+        ok = has_length & (u >= 0.0) & (u <= 1.0)
+        best = np.where(ok, np.minimum(best, np.maximum(0.0, line - re * np.where(left, reach_l[j], reach_r[j]))),
+                        best)
+        is_top = first_top if j == 0 else ~first_top
+        exact |= ok & is_top
+        u_top = np.where(is_top, u, u_top)
     need = ~exact
     if need.any():
         # distance to a convex set is convex along the line, so the nearest point of the wall is the

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -10,7 +11,9 @@ from socnav_stream.errors import ContextError
 from socnav_stream.features.arrays import episode_arrays
 from socnav_stream.features.names import FEATURE_MAXIMA, FEATURE_NAMES, N_STEP_FEATURES
 from socnav_stream.features.steps import FRAME_THRESHOLD, Mode, Steps, compute_steps, round32
-from socnav_stream.spec.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from socnav_stream.spec.trajectory import Trajectory
 
 _MAXIMA = np.asarray(FEATURE_MAXIMA)
 

@@ -98,11 +98,16 @@ def _increasing(t: np.ndarray) -> np.ndarray:
 
 def accelerations(vx: np.ndarray, vy: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Δv/Δt over consecutive kept steps; a_0 = 0 (the reference uses v_{-1} = v_0, t_{-1} = t_0 - 1)."""
-    dt = np.diff(t, prepend=t[0] - 1.0)
+    # the same element-wise differences as np.diff with `prepend`, without its concatenations
+    vx, vy, t = np.asarray(vx), np.asarray(vy), np.asarray(t)
+    dt, dvx, dvy = np.empty_like(t), np.empty_like(vx), np.empty_like(vy)
+    dt[0] = t[0] - (t[0] - 1.0)
+    np.subtract(t[1:], t[:-1], out=dt[1:])
     with np.errstate(divide="ignore", invalid="ignore"):
-        ax = np.diff(vx, prepend=vx[0]) / dt
-        ay = np.diff(vy, prepend=vy[0]) / dt
-    return ax, ay
+        dvx[0], dvy[0] = vx[0] - vx[0], vy[0] - vy[0]
+        np.subtract(vx[1:], vx[:-1], out=dvx[1:])
+        np.subtract(vy[1:], vy[:-1], out=dvy[1:])
+        return dvx / dt, dvy / dt
 
 
 @dataclass

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from socnav_stream.archive import Layout, read_episode
+from socnav_stream.archive import ArchiveError, Layout, read_episode
 from socnav_stream.producer.producer import Producer
 
 CONTEXT = "A delivery robot is navigating in a museum."
@@ -133,7 +133,7 @@ class ChaosReport:
 
     sent: int = 0  # robot samples sent (one per frame)
     archived: int = 0  # of them, found as frames of an archived episode
-    lost_reported: int = 0  # samples the archive says were lost (lost_samples, all streams)
+    lost_reported: int = 0  # robot samples the archive says were lost (all streams if not told per stream)
     lost_silent: int = 0  # robot samples neither archived nor covered by a report
     episodes_sent: int = 0
     episodes_archived: int = 0
@@ -142,7 +142,7 @@ class ChaosReport:
     merged: int = 0  # archived episodes holding frames of more than one sent episode
     renamed: int = 0  # archived under another id than the robot's
     scored: int = 0
-    scored_twice: int = 0
+    scored_twice: int = 0  # episodes with more than one distinct result (a re-published result is the same one)
     unscored: int = 0
     problems: list[str] = field(default_factory=list)
 
@@ -155,15 +155,36 @@ def _archived(root: Path, fleet: str) -> list[tuple[str, str, list[float], int]]
     """(robot, episode, frame times, lost_samples) of every closed episode of `fleet` in the archive."""
     layout = Layout(root)
     out = []
-    for ref in layout.iter_closed():
+    for ref in layout.iter_closed(finishing=True):  # committed (JSON) episodes, final MCAP or not yet
         if ref.fleet != fleet:
             continue
         traj = json.loads(layout.trajectory_path(ref).read_text())
         times = [round(float(f["timestamp"]), 6) for f in traj.get("sequence", [])]
-        meta = read_episode(layout.mcap_path(ref)).meta
-        lost = next((m["lost_samples"] for m in meta.values() if "lost_samples" in m), "0")
-        out.append((ref.robot, ref.episode, times, int(lost or 0)))
+        try:  # the journal while its MCAP is being finished (it holds the close metadata too)
+            close = read_episode(layout.closed_mcap(ref) or layout.mcap_path(ref)).meta.get("socnav.close", {})
+        except ArchiveError:  # renamed to the final .mcap between the two calls
+            close = read_episode(layout.mcap_path(ref)).meta.get("socnav.close", {})
+        if close.get("lost_streams"):  # per stream: the ledger counts robot samples
+            lost = int(json.loads(close["lost_streams"]).get("robot", 0))
+        else:
+            lost = int(close.get("lost_samples", "0") or 0)
+        out.append((ref.robot, ref.episode, times, lost))
     return out
+
+
+def _rejected_lost(root: Path, fleet: str) -> Counter[str]:
+    """Robot samples reported lost into episodes that were not archived (too few frames), per robot."""
+    lost: Counter[str] = Counter()
+    for ref, path in Layout(root).iter_rejected():
+        if ref.fleet != fleet:
+            continue
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        streams = record.get("lost_streams") or {}
+        lost[ref.robot] += int(streams.get("robot", 0) if streams else record.get("lost_samples", 0) or 0)
+    return lost
 
 
 def check_archive(root: str | Path, fleet: str, robots: Iterable[ScriptedRobot],
@@ -200,6 +221,9 @@ def check_archive(root: str | Path, fleet: str, robots: Iterable[ScriptedRobot],
                 rep.problems.append(f"frames of {s} archived as {robot}/{episode}")
         for t in times:
             seen[(robot, t)] += 1
+    for robot, n in _rejected_lost(Path(root), fleet).items():  # reported in a not-archived episode's record
+        lost_by_robot[robot] += n
+        rep.lost_reported += n
     for e in planned:
         eps = holders.get(e.episode, set())
         if len(eps) > 1:
@@ -220,8 +244,10 @@ def check_archive(root: str | Path, fleet: str, robots: Iterable[ScriptedRobot],
         rep.lost_silent += silent
         if silent:
             rep.problems.append(f"{robot}: {n} robot sample(s) missing, {lost_by_robot[robot]} reported lost")
-    counts = Counter((s["robot"], s["episode"]) for s in scores if s.get("fleet") == fleet
-                     and (model_id is None or s.get("model_id") == model_id))
+    results = {(s["robot"], s["episode"], s.get("model_id"), s.get("worker"), s.get("scored_at"))
+               for s in scores if s.get("fleet") == fleet and not s.get("provisional")
+               and (model_id is None or s.get("model_id") == model_id)}
+    counts = Counter((r, e) for r, e, *_ in results)  # distinct results: a re-published one counts once
     for robot, episode, _times, _lost in archived:
         n = counts.get((robot, episode), 0)
         rep.scored += n > 0

@@ -191,6 +191,8 @@ class Scene:
 
 
 def _num(value: Any, default: float = 0.0) -> float:
+    if type(value) is float and value - value == 0.0:  # the common case first: a finite float
+        return value
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         return default
     return float(value)

@@ -25,6 +25,7 @@ from enum import IntEnum
 from functools import cache
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from socnav_stream.scene.describe import Footprint, Goal, Point, Scene, SceneFrame, Thing, simplify, static_objects
@@ -366,16 +367,25 @@ def stamp(ns: int) -> dict[str, int]:
 
 
 def _r(v: float) -> float:
-    return round(float(v), 4)
+    return round(v, 4) if type(v) is float else round(float(v), 4)
 
 
+@cache
 def _color(c: RGBA) -> dict[str, float]:
+    """The color dict of `c`, built once (messages only read it: they are encoded as they are made)."""
     return {"r": c[0], "g": c[1], "b": c[2], "a": c[3]}
+
+
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+_sin, _cos = math.sin, math.cos
 
 
 def quaternion(yaw: float) -> dict[str, float]:
     """Rotation about +z by `yaw` radians."""
-    return {"x": 0.0, "y": 0.0, "z": _r(math.sin(yaw / 2)), "w": _r(math.cos(yaw / 2))}
+    if yaw == 0.0 and math.copysign(1.0, yaw) > 0.0:  # the common pose(x, y): as computed, but cheaper
+        return dict(_IDENTITY)
+    h = yaw / 2
+    return {"x": 0.0, "y": 0.0, "z": round(_sin(h), 4), "w": round(_cos(h), 4)}
 
 
 def pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
@@ -545,7 +555,11 @@ def grid_message(grid: Mapping[str, Any], ts: dict[str, int], frame_id: str = "w
     """A §A.2 grid as foxglove.Grid: int8 cells, row 0 at the origin (the §A.2 rows flipped)."""
     rows = grid["data"]
     width = int(grid["width"])
-    data = bytes(v & 0xFF for row in reversed(rows) for v in row)
+    try:  # as bytes(v & 0xFF for row in reversed(rows) for v in row), ~10x faster
+        cells = np.asarray(rows, dtype=np.int64)[::-1] if rows else np.zeros(0, dtype=np.int64)
+        data = (cells & 0xFF).astype(np.uint8).tobytes()
+    except (ValueError, TypeError, OverflowError):  # ragged rows
+        data = bytes(int(v) & 0xFF for row in reversed(rows) for v in row)
     cell = float(grid["cell_size"])
     return {"timestamp": ts, "frame_id": frame_id,
             "pose": pose(float(grid["x_orig"]), float(grid["y_orig"]), -0.01, float(grid.get("angle_orig", 0.0))),

@@ -21,7 +21,18 @@ from typing import Any
 
 import numpy as np
 
-from socnav_stream.scene.describe import Scene, Thing, describe, static_objects
+from socnav_stream.scene.describe import (
+    Footprint,
+    Scene,
+    Thing,
+    Wall,
+    _num,
+    _robot_shape,
+    _walls,
+    _wrap,
+    footprint,
+    static_objects,
+)
 
 CELL_SIZE = 0.1
 PADDING = 2.0
@@ -31,6 +42,79 @@ MAX_CELLS = 4_000_000
 def _extent(scene: Scene, padding: float) -> tuple[float, float, float, float]:
     xmin, ymin, xmax, ymax = scene.bounds(margin=0.0)
     return xmin - padding, ymin - padding, xmax + padding, ymax + padding
+
+
+def _outline(trajectory: Mapping[str, Any], tolerance: float = 0.05) -> tuple[tuple[float, float, float, float],
+                                                                             tuple[Wall, ...], list[Thing]]:
+    """What the grid needs of a trajectory dict, read as `describe` reads it but without the per-frame scene
+    (distances, speeds, frame objects): `Scene.bounds(margin=0)`, the walls and `static_objects(scene)`."""
+    walls = _walls(trajectory.get("walls"))
+    xs: list[float] = []
+    ys: list[float] = []
+    for x1, y1, x2, y2 in walls:
+        xs += [x1, x2]
+        ys += [y1, y2]
+    radius = 0.25  # describe's default robot footprint: a circle of 0.5 m
+    first: dict[Any, Thing] = {}
+    moving: set[Any] = set()
+    fps: dict[tuple[Any, float, float], Footprint] = {}
+
+    def num(v: Any) -> float:  # _num, with the common case (a finite float) first
+        return v if type(v) is float and v - v == 0.0 else _num(v)
+
+    for f in trajectory.get("sequence") or ():
+        if not isinstance(f, Mapping) or not isinstance(f.get("robot"), Mapping):
+            continue
+        r = f["robot"]
+        x, y = num(r.get("x")), num(r.get("y"))
+        if "shape" in r or "radius" in r:
+            sh = r.get("shape")
+            if "radius" not in r and type(sh) is dict and len(sh) == 3 and type(sh.get("width")) is float \
+                    and type(sh.get("length")) is float and type(sh.get("type")) is str:
+                sk = (sh["type"], sh["width"], sh["length"])  # the aggregator's own shapes: cached
+                fp = fps.get(sk)
+                if fp is None:
+                    fp = fps[sk] = footprint(sh)
+                radius = fp.radius
+            else:
+                radius = _robot_shape(r).radius
+        g = f.get("goal")
+        if isinstance(g, Mapping):  # as `_goal`: a missing coordinate is the robot's
+            gx, gy = _num(g.get("x"), x), _num(g.get("y"), y)
+        else:
+            gx, gy = x, y
+        xs += [x - radius, x + radius, gx]
+        ys += [y - radius, y + radius, gy]
+        for p in f.get("people") or ():
+            if isinstance(p, Mapping):
+                xs.append(num(p.get("x")))
+                ys.append(num(p.get("y")))
+        for i, o in enumerate(f.get("objects") or ()):
+            if not isinstance(o, Mapping):
+                continue
+            raw = o.get("shape", o.get("size"))
+            fp = None
+            if type(raw) is dict and len(raw) == 3 and type(raw.get("width")) is float \
+                    and type(raw.get("length")) is float and type(raw.get("type")) is str:
+                sk = (raw["type"], raw["width"], raw["length"])  # the aggregator's own shapes: cached
+                fp = fps.get(sk)
+                if fp is None:
+                    fp = fps[sk] = footprint(raw)
+            else:
+                fp = footprint(raw)
+            ox, oy, oa = num(o.get("x")), num(o.get("y")), num(o.get("angle"))
+            ext = max(fp.length, fp.width) / 2
+            xs += [ox - ext, ox + ext]
+            ys += [oy - ext, oy + ext]
+            key = (o.get("id", i), str(o.get("type", "object")))
+            ref = first.get(key)
+            if ref is None:
+                first[key] = Thing(key[0], key[1], ox, oy, oa, fp)
+            elif key not in moving and (abs(ox - ref.x) > tolerance or abs(oy - ref.y) > tolerance
+                                        or abs(_wrap(oa - ref.angle)) > tolerance):
+                moving.add(key)
+    bounds = (min(xs), min(ys), max(xs), max(ys)) if xs else (-1.0, -1.0, 1.0, 1.0)
+    return bounds, walls, [o for key, o in first.items() if key not in moving]
 
 
 def _mark_segment(occ: np.ndarray, x1: float, y1: float, x2: float, y2: float, x0: float, y0: float,
@@ -80,9 +164,14 @@ def _mark_object(occ: np.ndarray, o: Thing, x0: float, y0: float, cell: float) -
 
 def occupancy_grid(trajectory: Mapping[str, Any] | Scene, *, cell_size: float = CELL_SIZE,
                    padding: float = PADDING, max_cells: int = MAX_CELLS) -> dict[str, Any]:
-    """The §A.2 `grid` dict of a trajectory dict (or of its `Scene`), by the rules in the module docstring."""
-    scene = trajectory if isinstance(trajectory, Scene) else describe(trajectory)
-    xmin, ymin, xmax, ymax = _extent(scene, padding)
+    """The §A.2 `grid` dict of a trajectory dict (or of its `Scene`), by the rules in the module docstring.
+    A dict is read without building its scene description (the same cells, a fraction of the cost)."""
+    if isinstance(trajectory, Scene):
+        walls, fixed = trajectory.walls, static_objects(trajectory)
+        xmin, ymin, xmax, ymax = _extent(trajectory, padding)
+    else:
+        (xmin, ymin, xmax, ymax), walls, fixed = _outline(trajectory)
+        xmin, ymin, xmax, ymax = xmin - padding, ymin - padding, xmax + padding, ymax + padding
     cell = cell_size
     while True:
         width = max(1, math.ceil((xmax - xmin) / cell - 1e-9))
@@ -91,9 +180,9 @@ def occupancy_grid(trajectory: Mapping[str, Any] | Scene, *, cell_size: float = 
             break
         cell *= 2
     occ = np.zeros((height, width), dtype=np.int8)  # row 0 = lowest y here; flipped on output
-    for w in scene.walls:
+    for w in walls:
         _mark_segment(occ, *w, xmin, ymin, cell)
-    for o in static_objects(scene):
+    for o in fixed:
         _mark_object(occ, o, xmin, ymin, cell)
     return {"width": width, "height": height, "cell_size": cell, "x_orig": round(xmin, 6),
             "y_orig": round(ymin, 6), "angle_orig": 0.0, "data": occ[::-1].tolist()}

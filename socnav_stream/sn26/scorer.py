@@ -11,12 +11,13 @@ score` and the trainer's loader use.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 
@@ -31,11 +32,13 @@ from socnav_stream.features.names import FEATURE_NAMES
 from socnav_stream.features.steps import compute_steps
 from socnav_stream.sn26.batching import buckets
 from socnav_stream.sn26.metadata import ModelError, ModelInfo
-from socnav_stream.spec.trajectory import Trajectory
+
+if TYPE_CHECKING:  # validated trajectories are accepted, but scoring bytes never imports the pydantic models
+    from socnav_stream.spec.trajectory import Trajectory
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "data" / "sn26-demo.onnx"
 ContextArg = str | ResolvedContext | Sequence[float] | None
-Episode = Trajectory | ParsedEpisode | bytes
+Episode: TypeAlias = "Trajectory | ParsedEpisode | bytes"
 
 _SESSIONS: dict[tuple[str, int], Any] = {}
 _LOCK = threading.Lock()
@@ -88,7 +91,7 @@ class Score:
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite metrics become None), as `socnav score --json` prints it."""
         def num(v: float) -> float | None:
-            return v if np.isfinite(v) else None
+            return v if math.isfinite(v) else None
 
         return {
             "name": self.name,
