@@ -51,10 +51,22 @@ class Recorder(BusService):
         return [i.kind for b in self.batches for i in b]
 
 
+def _routed(b, *keys_: str) -> None:
+    """Wait until a subscriber for each key is known to peer `b` (a put before the subscription has reached
+    `b` goes nowhere)."""
+    pubs = [b.declare_publisher(k) for k in keys_]
+    try:
+        wait_until(lambda: all(p.matching_status for p in pubs), 20, message=f"subscribers of {keys_} routed")
+    finally:
+        for p in pubs:
+            p.undeclare()
+
+
 def test_batches_priority_first_and_handler_errors_do_not_stop_it(bus_pair):
     a, b = bus_pair
     svc = Recorder(a, ident="w-prio").start()
     try:
+        _routed(b, "t/bulk/x", "t/pri/x")
         svc.hold.clear()
         b.put("t/bulk/first", b"1")  # the thread takes this and then waits in handle_batch
         wait_until(svc.held.is_set)
@@ -81,6 +93,7 @@ def test_overflow_is_counted_and_reported_as_own_drop(bus_pair):
     sub = b.declare_subscriber(keys.SERVICE_ERRORS, errors.on_sample)
     svc = Recorder(a, ident="w-full", bulk_size=3).start()
     try:
+        _routed(b, "t/bulk/x", "t/pri/x")
         svc.hold.clear()
         b.put("t/bulk/first", b"1")
         wait_until(svc.held.is_set)

@@ -193,21 +193,28 @@ def test_aggregator_sigterm_and_kill9_at_random_moments(cluster):
     _assert_clean(rep, lossless=True)
 
 
-@pytest.mark.xfail(run=False, strict=True, reason=(
-    "open defect (issue 9): a robot whose cache (0.25 s) is shorter than the aggregator's down time loses "
-    "samples, as expected, but when no aggregator run ever archived anything of it (each restarted run is "
-    "killed while it still holds the robot's first items for ordering) the run that finally processes it "
-    "has no sequence state for it, so the samples before its cache window are not reported lost"))
 def test_a_short_cache_robot_s_losses_across_aggregator_kills_are_reported(cluster):
     """The same kills with a robot whose cache holds 0.25 s: what its cache no longer held while no
-    aggregator processed it is lost, and every such sample is reported (error record, `lost_samples`)."""
+    aggregator processed it is lost, and every such sample is reported (error record, `lost_samples` of an
+    archived episode or of a not-archived episode's record), also when no run ever archived anything of it
+    (each restarted run killed while it still held the robot's first items for ordering): its first
+    message (order counter 0) tells that its streams count from 0."""
     c = cluster
     c.start_worker("w-chaos")
     c.start_aggregator()
     session = open_session(mode="client", connect=[c.ep])
     robots = _robots(session, "chaosB", 1, CachePolicy(seconds=0.25, rate=20.0))
     _kill_and_restart_at_random_moments(c, robots)
+    last = robots[0].episodes[-1].episode  # sent after the last restart: within the cache, so archived
+    wait_until(lambda: any(x["fleet"] == "chaosB" and x["episode"] == last for x in c.closed), 60,
+               message=f"the last episode {last} archived")
     wait_until(lambda: not list(c.archive.glob("chaosB/*/*/*.active")), 60, message="every episode closed")
+
+    def scored() -> bool:  # every archived episode of the robot scored
+        archived = {p.name[:-len(".mcap")] for p in c.archive.glob("chaosB/*/*/*.mcap")}
+        return archived <= {k[2] for k in c.score_seen if k[0] == "chaosB"}
+
+    wait_until(scored, 90, interval=0.2, message="every archived episode of chaosB scored")
     rep = check_archive(c.archive, "chaosB", robots, c.scores)
     session.close()
     print("aggregator kills, 0.25 s cache:", rep.row())

@@ -213,3 +213,23 @@ def test_samples_reported_lost_before_a_restart_stay_counted_in_the_resumed_epis
     assert json.loads(read.meta["socnav.close"]["lost_streams"]) == {"robot": 3}
     reports = [json.loads(d) for topic, _, d in read.foreign if topic == "socnav/lost"]
     assert reports == [{"stream": "robot", "lost": 3, "reason": reports[0]["reason"]}]
+
+
+def test_a_robot_seen_from_its_first_message_reports_what_came_before_its_first_sample(tmp_path):
+    """A producer whose first message (order counter 0) arrives and of which nothing was ever archived:
+    robot samples before the first one received were sent and lost (e.g. a cache shorter than the time no
+    aggregator processed it), so they are reported — but not for a robot the archive already knows."""
+    agg, sink, _ = make(tmp_path)
+    agg.producer_started(keys.stream(F, R, "env"))
+    assert agg.robots[(F, R)].from_start
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(7, 10):  # seq 0..6 of the robot stream never arrived
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    put(agg, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink)
+    assert ep.lost_samples == 7
+    assert json.loads(read_episode(ep.archive.mcap).meta["socnav.close"]["lost_streams"]) == {"robot": 7}
+    other, _sink2, _ = make(tmp_path)  # the archive knows this robot now: no inference
+    other.producer_started(keys.stream(F, R, "env"))
+    assert not other.robots[(F, R)].from_start

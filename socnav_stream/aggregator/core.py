@@ -351,8 +351,8 @@ class Aggregator:
     def _sequence(self, state: RobotState, stream: str, seq: int, rx: float, t: float) -> bool:
         """Account for a producer sequence number; False for a duplicate (dropped, counted)."""
         tracker = state.seq.get(stream)
-        if tracker is None:
-            tracker = state.seq[stream] = StreamSeq()
+        if tracker is None:  # seen from its producer's start: every sample before the first one here is missing
+            tracker = state.seq[stream] = StreamSeq(last=-1) if state.from_start else StreamSeq()
         verdict = tracker.see(seq, rx, t)
         if verdict.kind == "duplicate":
             self.counters["duplicates"] += 1
@@ -556,6 +556,24 @@ class Aggregator:
         self.closed_index[(ref.fleet, ref.robot, ref.episode)] = ref
         while len(self.closed_index) > _CLOSED_INDEX:
             self.closed_index.popitem(last=False)
+
+    def producer_started(self, key: str, rx: float | None = None) -> None:
+        """The first message a producer ever sent (its robot-wide order counter is 0) arrived on `key`.
+
+        If this aggregator knows no sequence state of the robot and the archive holds nothing of it, every
+        robot sample before the first one received was sent and never archived: the robot's streams count
+        from 0, so those samples become sequence gaps and are reported lost like any other (a robot whose
+        cache is shorter than the time no aggregator processed it)."""
+        parsed = keys.parse(key)
+        if parsed is None or parsed.kind not in STREAM_MODELS:
+            return
+        try:
+            fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
+        except InvalidId:
+            return  # rejected when the item itself is handled
+        state = self._state(fleet, robot, key, self.clock.monotonic() if rx is None else rx)
+        if state is not None and not state.seq and not self.layout.has_robot(fleet, robot):
+            state.from_start = True
 
     def robot_lost(self, fleet: str, robot: str, now: float | None = None) -> None:
         """The robot's liveliness token went away: close its episode after `lost_grace` unless it returns."""

@@ -68,6 +68,7 @@ class RobotState:
     lost: int = 0
     lost_at: float | None = None  # when the liveliness token disappeared (receive clock)
     last_rx: float = 0.0  # last sample of any kind (for evicting idle state)
+    from_start: bool = False  # its producer's first message was seen and nothing of it was ever archived
 
     @property
     def memory(self) -> int:

@@ -258,6 +258,8 @@ class AggregatorService(BusService):
             ready += self._order.give_up_all(now)
         for item in ready:
             if isinstance(item.extra, tuple):
+                if item.extra[1] == 0:  # the producer's first message: it is seen from its start
+                    self._safe(self.core.producer_started, item.key, item.rx)
                 if item.rx < self._order_rx:
                     item.rx = self._order_rx
                 else:

@@ -248,6 +248,12 @@ class Layout:
                         out.add(name)
         return out
 
+    def has_robot(self, fleet: str, robot: str) -> bool:
+        """Whether anything of this robot was ever archived here (its directory exists)."""
+        if None in (_valid(fleet, "fleet"), _valid(robot, "robot")):
+            return False
+        return (self.root / fleet / robot).is_dir()
+
     def find(self, fleet: str, robot: str, episode: str) -> EpisodeRef | None:
         """The episode `episode` of this robot, on whichever day it was opened, if it has any file."""
         if None in (_valid(fleet, "fleet"), _valid(robot, "robot"), _valid(episode, "episode")):
