@@ -28,6 +28,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -185,12 +186,15 @@ def wait_count(read: Any, target: int, stall_s: float = 1.5, limit_s: float = 20
     return last, last_change
 
 
-def run_raw(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
+def run_raw(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float,
+            validate: Callable[[bytes], object] | None = None) -> dict[str, Any]:
+    """A raw subscriber that validates each robot sample in its callback (default: pydantic `decode`)."""
+    check = validate or (lambda data: decode(RobotSample, data))
     counts = {"ok": 0, "bad": 0}
 
     def on_sample(sample: Any) -> None:
         try:
-            decode(RobotSample, sample.payload.to_bytes())
+            check(sample.payload.to_bytes())
             counts["ok"] += 1
         except Exception:
             counts["bad"] += 1
@@ -214,23 +218,7 @@ def run_raw_fast(session: Any, pub: Publisher, names: list[str], rate: float | N
     fast = getattr(codec, "decode_stream", None)
     if fast is None:
         return None
-    counts = {"ok": 0, "bad": 0}
-
-    def on_sample(sample: Any) -> None:
-        try:
-            fast("robot", sample.payload.to_bytes())
-            counts["ok"] += 1
-        except Exception:
-            counts["bad"] += 1
-
-    sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", on_sample)
-    time.sleep(0.5)
-    sent, elapsed = pub.call("run", names, rate, duration, False)
-    t_end = time.perf_counter()
-    _, t_last = wait_count(lambda: counts["ok"] + counts["bad"], sent)
-    sub.undeclare()
-    return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"], "dropped": 0,
-            "drain": max(0.0, t_last - t_end), "depth": 0}
+    return run_raw(session, pub, names, rate, duration, lambda data: fast("robot", data))
 
 
 def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
