@@ -66,7 +66,14 @@ def test_aggregator_indexes_closed_announced_and_scored_episodes(tmp_path: Path,
             return (announced, rows) if ok else None
 
         # the catalogue is written off the processing thread: each announced episode shows up in it
-        announced, rows = wait_until(indexed_all, timeout=60, message="announced episodes in the catalogue")
+        def what() -> str:
+            with Catalogue.open(archive) as cat:
+                states = {r.episode: r.state for r in cat.query(fleet=FLEET)}
+            sent = sorted(m.episode for m in closed.decoded(EpisodeClosed))
+            counts = {k: v for k, v in agg.counters.items() if v}
+            return f"announced episodes in the catalogue (announced {sent}, catalogue {states}, counters {counts})"
+
+        announced, rows = wait_until(indexed_all, timeout=60, message=what)
         assert all(rows[e].announce_count >= 1 and rows[e].frames > 0 and rows[e].mcap_size for e in announced)
         # a published score is recorded through the aggregator's record_score path
         first = sorted(announced)[0]

@@ -222,7 +222,25 @@ def test_rate_limit(tmp_path):
     send(a, "task", task(), rx=0.0)
     for k in range(30):
         send(a, "robot", robot(k * 0.01), rx=0.001 * k)
-    assert a.counters["throttled"] == 21
+    assert a.counters["throttled"] == 20  # the task has its own (control) limiter
+    assert [e.kind for e in bus.errors()] == ["rate-limit"]
+
+
+def test_throttled_samples_are_refused_not_lost_and_never_throttle_control(tmp_path):
+    """A robot over its rate limit: the refused samples count as the episode's rejected samples (the
+    aggregator's own drop), their sequence numbers are accounted (no gap reported as lost in transit), and
+    its start/end still get through."""
+    bus = Bus()
+    a = Aggregator(tmp_path, bus, rules=Rules(rate_limit=10, gap_window=0.0))
+    send(a, "task", {**task(), "seq": 0}, rx=0.0)
+    send(a, "episode", {"t": 0.0, "action": "start", "seq": 1}, rx=0.0)
+    for k in range(30):
+        send(a, "robot", {**robot(k * 0.01, x=0.01 * k), "seq": k}, rx=0.001 * k)
+    send(a, "episode", {"t": 0.5, "action": "end", "seq": 2}, rx=0.05)
+    a.tick(10.0)
+    (ep,) = bus.closed()
+    assert ep.reason == "end" and a.counters["throttled"] == 20 and a.counters["lost"] == 0
+    assert ep.rejected_samples == 20 and ep.lost_samples == 0 and ep.frames == 10
     assert [e.kind for e in bus.errors()] == ["rate-limit"]
 
 

@@ -150,7 +150,8 @@ def test_case5_new_robot_ids_are_bounded_and_idle_state_evicted(tmp_path):
 
 
 def test_case6_rejected_payloads_are_raw_and_bounded_and_short_episodes_are_not_archived(tmp_path):
-    agg, sink, _ = make(tmp_path, max_rejected_bytes=10_000)
+    # (the flood of starts below is within one clock second: lift the control limiter, tested elsewhere)
+    agg, sink, _ = make(tmp_path, max_rejected_bytes=10_000, control_rate_limit=1e6)
     episode(agg, 2)
     for _ in range(100):
         put(agg, "robot", None, raw=b"\xff" * 1000)

@@ -44,7 +44,11 @@ class Rules:
     max_message_bytes: int = 1 << 20
     """Reject larger samples before parsing."""
     rate_limit: float = 2000.0
-    """Samples per second per robot (all streams); more are dropped with an error record."""
+    """Robot, humans and objects samples per second per robot; more are dropped (counted, an error record per
+    second, the episode's `rejected_samples`; their sequence numbers are still accounted, so they are never
+    reported as lost in transit)."""
+    control_rate_limit: float = 100.0
+    """Task, episode and env messages per second per robot (own limiter: samples never throttle them)."""
     lost_grace: float = 5.0
     """Close with `robot-lost` this long after the robot's liveliness token disappears, unless it comes
     back or samples resume first (a router restart drops every token for a moment)."""

@@ -76,6 +76,7 @@ SWEEP_INTERVAL = 0.2
 _CLOSED_INDEX = 100_000
 _MAX_PENDING = 100_000
 _REANNOUNCE_PER_TICK = 50
+_BULK = frozenset(("robot", "humans", "objects"))  # the high-rate streams; the others are control
 _KEY_CACHE = 100_000  # producer keys remembered with their checked ids (cleared when full)
 
 
@@ -226,16 +227,20 @@ class Aggregator:
             state = self._state(fleet, robot, key, rx)
             if state is None:
                 return
-        if not latched and not state.rate.allow(rx):
-            self.counters["throttled"] += 1
-            if rx - state.last_rate_report >= 1.0:
-                state.last_rate_report = rx
-                self.reject(fleet, robot, key, "rate-limit", f"more than {self.rules.rate_limit:g} samples/s; "
-                            f"{state.rate.dropped} dropped so far")
-            return
+        if latched:
+            allowed = True
+        elif stream in _BULK:
+            allowed = state.rate.allow(rx)
+        else:  # control streams have their own limiter: a flood of samples never throttles a start or an end
+            if state.control_rate is None:
+                state.control_rate = RateLimiter(self.rules.control_rate_limit)
+            allowed = state.control_rate.allow(rx)
         try:
             msg = decode_stream(stream, payload, self.rules.max_message_bytes)
         except Rejection as rej:
+            if not allowed:
+                self._throttled(state, key, stream, rx)
+                return
             self.reject(fleet, robot, key, rej.kind, rej.reason, rej.field)
             self._archive_rejected(state, key, payload, rej.reason, rej.field, rej.kind, rx_ns)
             return
@@ -251,13 +256,19 @@ class Aggregator:
                 msg.t <= self._archived_until.get((fleet, robot), float("-inf")):
             self.counters["duplicates"] += 1  # history replayed by a producer's cache: already archived
             return
-        if not latched and stream in ("robot", "humans", "objects") and not self._within_budget(state, stream,
-                                                                                              msg, payload, key):
-            return
-        self.counters["samples"] += 1
+        # the sequence number is accounted before this aggregator's own refusals (rate, budget), so what it
+        # refuses is reported as refused (`rejected_samples`), never as a gap lost in transit
         seq = getattr(msg, "seq", None)
         if seq is not None and not latched and not self._sequence(state, stream, seq, rx, msg.t):
             return
+        if not allowed:
+            self._throttled(state, key, stream, rx)
+            return
+        if not latched and stream in _BULK and not self._within_budget(state, stream, msg, payload, key):
+            if state.episode is not None:
+                state.episode.builder.rejected += 1
+            return
+        self.counters["samples"] += 1
         if latched:
             if stream == "env":
                 state.env = (msg, payload, rx_ns)
@@ -270,6 +281,19 @@ class Aggregator:
             self.reject(fleet, robot, key, "internal", f"archive write failed: {exc}")
         if state.episode is not None:
             self._touch(state.episode)
+
+    def _throttled(self, state: RobotState, key: str, stream: str, rx: float) -> None:
+        """A sample over the robot's rate limit: counted (`throttled`, the episode's `rejected_samples`), and
+        reported at most once per second per robot."""
+        self.counters["throttled"] += 1
+        if state.episode is not None:
+            state.episode.builder.rejected += 1
+        if rx - state.last_rate_report >= 1.0:
+            state.last_rate_report = rx
+            limit = self.rules.rate_limit if stream in _BULK else self.rules.control_rate_limit
+            dropped = state.rate.dropped + (state.control_rate.dropped if state.control_rate else 0)
+            self.reject(state.fleet, state.robot, key, "rate-limit", f"more than {limit:g} {stream} samples/s"
+                        f"{'' if stream in _BULK else ' (control)'}; {dropped} dropped so far")
 
     def account(self, delta: int) -> None:
         """Add `delta` estimated bytes to the aggregator-wide memory in use."""

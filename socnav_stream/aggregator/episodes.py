@@ -57,7 +57,8 @@ class RobotState:
 
     fleet: str
     robot: str
-    rate: RateLimiter
+    rate: RateLimiter  # robot, humans, objects
+    control_rate: RateLimiter | None = None  # task, episode, env (created on the first one)
     env: tuple[Any, bytes, int] | None = None  # (message, raw payload, receive ns)
     task: tuple[Task, bytes, int] | None = None
     episode: OpenEpisode | None = None

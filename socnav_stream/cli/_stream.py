@@ -39,7 +39,8 @@ def add_rule_args(p: argparse.ArgumentParser) -> None:
             "pre_episode": "humans/objects received up to this many s before an episode opens are used",
             "inline_limit": "announcements carry the trajectory inline up to this many bytes",
             "max_message_bytes": "reject larger samples",
-            "rate_limit": "samples per second per robot; more are dropped with an error record",
+            "rate_limit": "robot/humans/objects samples per second per robot; more are dropped with an error record",
+            "control_rate_limit": "task/episode/env messages per second per robot (own limiter)",
             "lost_grace": "close with robot-lost this many s after the robot's liveliness token disappears "
                           "(unless it returns or samples resume)",
         }.get(f.name) or RULE_HELP[f.name]
