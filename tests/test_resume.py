@@ -233,3 +233,68 @@ def test_a_robot_seen_from_its_first_message_reports_what_came_before_its_first_
     other, _sink2, _ = make(tmp_path)  # the archive knows this robot now: no inference
     other.producer_started(keys.stream(F, R, "env"))
     assert not other.robots[(F, R)].from_start
+
+
+def _age_archive(root, seconds):
+    """Make every archived file look `seconds` older than the test clock's wall time (past HISTORY_GUARD)."""
+    import os
+
+    for path in root.rglob("*.mcap"):
+        os.utime(path, (NOW - seconds, NOW - seconds))
+
+
+def _second_run(tmp_path, instance, counter, first_seq):
+    """A restarted aggregator (the archive's last episode of the robot older than HISTORY_GUARD) that sees
+    the producer `instance` from order counter `counter`, then an episode with robot seq first_seq.. +2."""
+    b, sink, _ = make(tmp_path)
+    b.start()
+    if instance is not None:
+        b.producer_seen(keys.stream(F, R, "robot"), instance, counter)
+    put(b, "episode", {"t": NOW + 10, "action": "start", "episode": "run-2", "seq": 2})
+    for k in range(first_seq, first_seq + 3):
+        put(b, "robot", rs(NOW + 10 + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 12, "action": "end", "reason": "arrived", "seq": 3})
+    (ep,) = closed(sink)
+    return b, ep
+
+
+def test_a_robot_s_sequence_numbers_outlive_the_restart_window(tmp_path):
+    """Issue 9.6: every close records the robot's last sequence numbers and producer instance
+    (`<root>/<fleet>/<robot>/.seq.json`); a run started long after (no recent episode to read them from)
+    that sees the same producer instance continues its streams, so what it sent while no aggregator ran
+    and its cache no longer holds is reported lost."""
+    agg, sink, _ = make(tmp_path)
+    agg.producer_seen(keys.stream(F, R, "env"), b"\x01" * 8, 3)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(5):
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    put(agg, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (first,) = closed(sink)
+    assert first.lost_samples == 0
+    saved = json.loads(Layout(tmp_path).seq_state_path(F, R).read_bytes())
+    assert saved["instance"] == "01" * 8 and saved["streams"]["robot"][0] == 4 and saved["streams"]["episode"][0] == 1
+    _age_archive(tmp_path, 1000)
+    b, ep = _second_run(tmp_path, b"\x01" * 8, 40, first_seq=10)
+    assert ep.lost_samples == 5 and b.counters["lost"] == 5  # robot seq 5..9 never arrived
+    assert json.loads(read_episode(ep.archive.mcap).meta["socnav.close"]["lost_streams"]) == {"robot": 5}
+
+
+def test_a_restarted_producer_counts_from_zero_and_without_an_instance_nothing_is_inferred(tmp_path):
+    """Another instance than the recorded one restarted since the robot's last close: nothing of it was
+    archived, so its streams count from 0 (its seq 0..9 are reported lost, not compared with the old
+    instance's numbers). A producer without an order attachment (no instance) gets no inference."""
+    agg, _sink, _ = make(tmp_path)
+    agg.producer_seen(keys.stream(F, R, "env"), b"\x01" * 8, 3)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(20):
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    put(agg, "episode", {"t": NOW + 5, "action": "end", "reason": "arrived", "seq": 1})
+    _age_archive(tmp_path, 1000)
+    keep = tmp_path.parent / f"{tmp_path.name}-copy"
+    shutil.copytree(tmp_path, keep)
+    _b, ep = _second_run(tmp_path, b"\x02" * 8, 40, first_seq=10)
+    assert ep.lost_samples == 10 + 2  # robot seq 0..9 and episode seq 0..1 of the new instance
+    _c, ep = _second_run(keep, None, 40, first_seq=10)
+    assert ep.lost_samples == 0

@@ -65,7 +65,8 @@ RELATIVE_CLOCK = 1e9
 """Sample times below this (about 2001-09-09 as epoch seconds) are a relative clock (simulation, replay)."""
 MCAP_MAX_T = (2**64 - 1) / 1e9
 COUNTERS = ("samples", "rejected", "late", "outside_episode", "lost", "episodes_closed", "episodes_rejected",
-            "episodes_resumed", "throttled", "queue_dropped", "scores_recorded", "scores_refused", "duplicates",
+            "episodes_resumed", "seq_state_failed", "throttled", "queue_dropped", "scores_recorded", "scores_refused",
+            "duplicates",
             "recovered_samples", "clock_jumps", "time_rejected", "budget_rejected", "rejected_bytes_dropped",
             "robots_evicted", "robots_refused", "errors_suppressed", "announced", "reannounced")
 HISTORY_GUARD = 120.0
@@ -477,6 +478,7 @@ class Aggregator:
         state = self.robots.get((b.fleet, b.robot))
         if state is not None:  # gaps still open now belong to this episode: nothing can fill them any more
             self._expire_gaps(float("inf"), [state], "before the episode closed", ep)
+            self._save_seq(state)
         traj = b.trajectory(reason, self.source)
         frames = len(traj["sequence"])
         if frames < self.rules.min_frames:
@@ -582,12 +584,23 @@ class Aggregator:
             self.closed_index.popitem(last=False)
 
     def producer_started(self, key: str, rx: float | None = None) -> None:
-        """The first message a producer ever sent (its robot-wide order counter is 0) arrived on `key`.
+        """The first message a producer ever sent (its robot-wide order counter is 0) arrived on `key`
+        (`producer_seen` with counter 0, for callers that do not know the producer's instance)."""
+        self.producer_seen(key, None, 0, rx)
 
-        If this aggregator knows no sequence state of the robot and the archive holds nothing of it, every
-        robot sample before the first one received was sent and never archived: the robot's streams count
-        from 0, so those samples become sequence gaps and are reported lost like any other (a robot whose
-        cache is shorter than the time no aggregator processed it)."""
+    def producer_seen(self, key: str, instance: bytes | None, counter: int, rx: float | None = None) -> None:
+        """The first message of a producer instance that this aggregator handles (order attachment: its
+        `instance` and robot-wide `counter`) arrived on `key`; call before handling it.
+
+        Restores what the robot's sequence accounting needs when this run knows nothing of the robot:
+        * the instance archived the robot's last episode (`Layout.seq_state_path`): its streams continue
+          from the sequence numbers recorded then, so what it sent while no aggregator ran and its cache no
+          longer holds is reported lost;
+        * a message with counter 0, or another instance than the recorded one (the producer restarted
+          since): nothing of this instance was archived, so its streams count from 0 and every sample
+          before the first one received is reported lost (a robot whose cache is shorter than the time no
+          aggregator processed it).
+        Without a record (never archived here) only counter 0 says the producer is seen from its start."""
         parsed = keys.parse(key)
         if parsed is None or parsed.kind not in STREAM_MODELS:
             return
@@ -596,8 +609,49 @@ class Aggregator:
         except InvalidId:
             return  # rejected when the item itself is handled
         state = self._state(fleet, robot, key, self.clock.monotonic() if rx is None else rx)
-        if state is not None and not state.seq and not self.layout.has_robot(fleet, robot):
+        if state is None:
+            return
+        inst = instance.hex() if instance is not None else None
+        if inst is not None and state.instance == inst:
+            return
+        state.instance = inst or state.instance
+        if state.seq:  # known here (resumed, recently archived, or seen in this run): its trackers go on
+            return
+        saved = self._load_seq(fleet, robot) if inst is not None else None
+        if saved is not None:
+            if saved["instance"] == inst:
+                for stream, (last, last_t) in saved["streams"].items():
+                    state.seq[stream] = StreamSeq(last=last, last_t=last_t)
+            else:  # restarted since the robot's last close: nothing of this instance was archived
+                state.from_start = True
+        elif counter == 0 and not self.layout.has_robot(fleet, robot):
             state.from_start = True
+
+    def _load_seq(self, fleet: str, robot: str) -> dict[str, Any] | None:
+        """The robot's recorded sequence state (`_save_seq`), or None (none, unreadable or malformed)."""
+        try:
+            raw = json.loads(self.layout.seq_state_path(fleet, robot).read_bytes())
+            streams = {str(k): (int(v[0]), float(v[1])) for k, v in raw["streams"].items()
+                       if k in STREAM_MODELS}
+            return {"instance": str(raw.get("instance") or ""), "streams": streams}
+        except (OSError, ValueError, TypeError, KeyError, IndexError, AttributeError, InvalidId):
+            return None
+
+    def _save_seq(self, state: RobotState) -> None:
+        """Record the robot's last sequence number per stream and its producer instance (at every close and
+        at a stop): a later run restores them (`producer_seen`). No fsync: a lost record only means the
+        next run cannot count what the robot sent while none ran."""
+        if state.instance is None or not state.seq:
+            return
+        streams = {s: [t.last, t.last_t if t.last_t != float("-inf") else -1.0]
+                   for s, t in state.seq.items() if t.last is not None}
+        try:
+            self.layout.write_atomic(self.layout.seq_state_path(state.fleet, state.robot),
+                                     json.dumps({"instance": state.instance, "streams": streams}).encode(),
+                                     fsync=False)
+        except (OSError, ArchiveError, InvalidId) as exc:
+            self.counters["seq_state_failed"] += 1
+            log.warning("cannot record the sequence state of %s/%s: %s", state.fleet, state.robot, exc)
 
     def robot_lost(self, fleet: str, robot: str, now: float | None = None) -> None:
         """The robot's liveliness token went away: close its episode after `lost_grace` unless it returns."""
@@ -672,12 +726,15 @@ class Aggregator:
         self._summaries(self.clock.monotonic(), force=True)
 
     def suspend(self) -> None:
-        """Stop without closing: every open episode's `.active` file stays, to be resumed by the next start."""
+        """Stop without closing: every open episode's `.active` file stays, to be resumed by the next start;
+        robots between episodes get their sequence state recorded (`_save_seq`)."""
         for state in self.robots.values():
             ep = state.episode
             if ep is not None:
                 ep.writer.abandon()
                 state.episode = None
+            elif state.instance is not None and state.seq and self.layout.has_robot(state.fleet, state.robot):
+                self._save_seq(state)
         self._writers.clear()
         self._summaries(self.clock.monotonic(), force=True)
 

@@ -70,6 +70,7 @@ class RobotState:
     lost_at: float | None = None  # when the liveliness token disappeared (receive clock)
     last_rx: float = 0.0  # last sample of any kind (for evicting idle state)
     from_start: bool = False  # its producer's first message was seen and nothing of it was ever archived
+    instance: str | None = None  # its producer instance (order attachment, hex), once seen
 
     @property
     def memory(self) -> int:

@@ -40,6 +40,7 @@ log = logging.getLogger("socnav.aggregator")
 BULK = frozenset(("robot", "humans", "objects"))
 PRIORITY = frozenset(("task", "env", "episode"))
 _KNOWN = 50_000
+_MAX_INSTANCES = 100_000  # producer instances remembered (as many sources as `CausalOrder` keeps)
 
 
 class CloseWorker:
@@ -142,6 +143,7 @@ class AggregatorService(BusService):
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
         self._order = CausalOrder()  # each robot's messages in the order it sent them, across its streams
         self._order_rx = float("-inf")
+        self._instances: dict[str, bytes] = {}  # producer key → its instance last passed to `producer_seen`
         self._drops_seen = 0  # bulk-queue drops already answered by giving up the gaps they leave
         self._transports = -1  # transports open (from `watch_link`; -1: not known yet)
         self._base_hold = self._order.hold
@@ -256,9 +258,16 @@ class AggregatorService(BusService):
         if dropped != self._drops_seen:
             self._drops_seen = dropped
             ready += self._order.give_up_all(now)
+        instances = self._instances
         for item in ready:
             if isinstance(item.extra, tuple):
-                if item.extra[1] == 0:  # the producer's first message: it is seen from its start
+                src = item.key[:item.key.rfind("/")]
+                if instances.get(src) != item.extra[0]:  # a producer instance first handled here
+                    instances[src] = item.extra[0]
+                    if len(instances) > _MAX_INSTANCES:
+                        instances.pop(next(iter(instances)))
+                    self._safe(self.core.producer_seen, item.key, item.extra[0], item.extra[1], item.rx)
+                elif item.extra[1] == 0:  # the producer's first message: it is seen from its start
                     self._safe(self.core.producer_started, item.key, item.rx)
                 if item.rx < self._order_rx:
                     item.rx = self._order_rx

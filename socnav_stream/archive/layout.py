@@ -6,10 +6,11 @@
     <root>/<fleet>/<robot>/<YYYY-MM-DD>/<episode>.json                    its SocNav trajectory
     <root>/<fleet>/<robot>/<YYYY-MM-DD>/.scores/<episode>/<model>.json    score records, one per model
     <root>/<fleet>/<robot>/<YYYY-MM-DD>/.rejected/<episode>.json          record of an episode not archived
+    <root>/<fleet>/<robot>/.seq.json                                      the robot's last sequence numbers
     <any dir>/<name>.<random hex>.tmp                                     write in progress (temp + rename)
 
 Ids are `wire.keys.check_id` ids: they start with a letter or digit and contain no archive suffix, so
-`.scores`, `.rejected` and `*.tmp` can never be reached by an id, and a file name maps back to exactly
+`.scores`, `.rejected`, `.seq.json` and `*.tmp` can never be reached by an id, and a file name maps back to exactly
 one id. The day is the UTC date the episode was opened.
 """
 
@@ -34,6 +35,7 @@ RECOVERING_SUFFIX = ".mcap.active.recovering"
 JSON_SUFFIX = ".json"
 SCORES_DIR = ".scores"
 REJECTED_DIR = ".rejected"
+SEQ_STATE = ".seq.json"
 FILE_MODE = 0o644
 DIR_MODE = 0o755
 MAX_OPEN_FILES = 256
@@ -173,6 +175,11 @@ class Layout:
     def rejected_path(self, ref: EpisodeRef) -> Path:
         """A small record of an episode that was not archived as a trajectory (e.g. fewer than 2 frames)."""
         return self.day_dir(ref) / REJECTED_DIR / f"{ref.episode}{JSON_SUFFIX}"
+
+    def seq_state_path(self, fleet: str, robot: str) -> Path:
+        """The robot's last sequence numbers per stream and its producer instance, as of its last close (what
+        a restarted aggregator needs to count what the robot sent while none ran). Checked ids only."""
+        return self.root / check_id(fleet, "fleet") / check_id(robot, "robot") / SEQ_STATE
 
     def ref(self, fleet: str, robot: str, day: str, episode: str) -> EpisodeRef:
         """An EpisodeRef from parts, each checked (InvalidId / ArchiveError if unusable)."""
@@ -418,8 +425,11 @@ class Layout:
         if not directory.is_dir():
             raise ArchiveError(f"{directory} exists and is not a directory")
 
-    def write_atomic(self, path: Path, data: bytes) -> None:
-        """Write `data` to `path` whole or not at all (unique temp file, fsync, rename), with `file_mode`."""
+    def write_atomic(self, path: Path, data: bytes, *, fsync: bool = True) -> None:
+        """Write `data` to `path` whole or not at all (unique temp file, fsync, rename), with `file_mode`.
+
+        fsync: flush the data to the disk before the rename (False: the OS writes it later; a power cut may
+            then leave the previous version or an empty file, which readers must treat as absent)."""
         self.make_dirs(path.parent)
         tmp = path.with_name(f"{path.name}.{os.urandom(6).hex()}.tmp")
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, self.file_mode)
@@ -428,7 +438,8 @@ class Layout:
             view = memoryview(data)
             while view:
                 view = view[os.write(fd, view):]
-            os.fsync(fd)
+            if fsync:
+                os.fsync(fd)
             os.close(fd)
             fd = -1
             os.replace(tmp, path)

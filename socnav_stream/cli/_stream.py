@@ -251,7 +251,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for item in args.paths:
         p = Path(item)
         if p.is_dir():
-            found = sorted(q for q in p.rglob("*.json") if q.name != "trajectory_variants.json")
+            found = sorted(q for q in p.rglob("*.json") if q.name != "trajectory_variants.json"
+                           and not any(part.startswith(".") for part in q.relative_to(p).parts))  # sidecars
             if not found:
                 raise UsageError(f"{p}: no trajectory *.json files in this directory")
             paths += found
