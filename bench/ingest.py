@@ -263,13 +263,36 @@ def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | Non
             "dropped": counts["dropped"], "drain": max(0.0, t_last - t_end), "depth": counts["depth"]}
 
 
+LIVE_PROFILE: Any = None  # a cProfile.Profile of the processing thread's batches during timed runs (--profile-live)
+
+
+def _profiled(svc: AggregatorService, on: threading.Event) -> None:
+    """Profile `svc.handle_batch` (the processing thread's per-sample work) into LIVE_PROFILE while `on` is set."""
+    handle = svc.handle_batch
+
+    def handle_batch(batch: Any) -> None:
+        if not on.is_set():
+            return handle(batch)
+        LIVE_PROFILE.enable()
+        try:
+            return handle(batch)
+        finally:
+            LIVE_PROFILE.disable()
+
+    svc.handle_batch = handle_batch  # type: ignore[method-assign]
+
+
 def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float,
                    root: Path) -> dict[str, Any]:
     # robots new to the publisher process, and only their samples counted: a new aggregator's advanced
     # subscriber fetches the earlier steps' samples from the producers' caches (late-join history)
     tag = next(_RUNS)
     names = [f"{n}a{tag}" for n in names]
-    svc = AggregatorService(session, root, rules=Rules(rate_limit=1e9, idle_timeout=60)).start()
+    svc = AggregatorService(session, root, rules=Rules(rate_limit=1e9, idle_timeout=60))
+    timed = threading.Event()
+    if LIVE_PROFILE is not None:
+        _profiled(svc, timed)
+    svc.start()
     c = svc.core.counters
     try:
         time.sleep(0.5)
@@ -297,10 +320,12 @@ def run_aggregator(session: Any, pub: Publisher, names: list[str], rate: float |
                 total += ep.builder.counts.get("robot", 0) if ep is not None else 0
             return total
 
+        timed.set()
         sent, elapsed = pub.call("run", names, rate, duration, False)
         t_end = time.perf_counter()
         # samples behind a gap left by a queue drop wait up to CausalOrder.hold (3 s) for a recovery: wait longer
         _, t_last = wait_count(lambda: processed() + c["queue_dropped"] - base_drop, sent, stall_s=1.5 + HOLD_S)
+        timed.clear()
         stop.set()
         watcher.join()
         result = {"sent": sent, "elapsed": elapsed, "received": processed(), "bad": c["rejected"],
@@ -569,12 +594,19 @@ def main() -> int:
                         help="only the RSS phases (robot, then robot + humans with 5 people) and the per-tick figure")
     parser.add_argument("--capacity-only", action="store_true",
                         help="only the unpaced capacity runs (no rate steps, no RSS)")
+    parser.add_argument("--profile-live", action="store_true",
+                        help="cProfile the aggregator's processing thread (handle_batch) during the timed runs")
     parser.add_argument("--rounds", type=int, default=1,
                         help="capacity runs per consumer, alternating; the best of each is kept (default 1)")
     parser.add_argument("--publisher-cost", action="store_true",
                         help="only compare plain and advanced (zenoh.ext) publishers, unpaced")
     args = parser.parse_args()
     start = time.perf_counter()
+    if args.profile_live:
+        import cProfile
+
+        global LIVE_PROFILE
+        LIVE_PROFILE = cProfile.Profile()
     from importlib.metadata import version
 
     import pydantic
@@ -730,6 +762,17 @@ def main() -> int:
     if args.profile:
         print()
         profile_handle()
+    if LIVE_PROFILE is not None:
+        import io
+        import pstats
+
+        out = io.StringIO()
+        pstats.Stats(LIVE_PROFILE, stream=out).sort_stats("tottime").print_stats(25)
+        text = out.getvalue()
+        print()
+        print("cProfile of the aggregator's processing thread (handle_batch) during the timed runs, top 25 by own "
+              "time (the Zenoh callback thread's enqueue is not in it):")
+        print(text[text.find("ncalls"):].rstrip().replace(str(BENCH.parent) + "/", ""))
     print(f"total wall time {time.perf_counter() - start:.1f} s")
     return 0
 

@@ -291,13 +291,17 @@ def summarise(layout: str, run: dict[str, Any]) -> tuple[list[list[str]], dict[s
     close_score = [1e3 * (r["scored_at"] - r["closed_at"]) for r in ok]
     close_rx = [1e3 * (r["rx"] - r["closed_at"]) for r in ok]
     end_rx = [1e3 * (r["rx"] - ends[r["key"]]) for r in ok if r.get("key") in ends]
-    prep = [r["timings"].get("prepare", float("nan")) for r in ok]
-    batch_ms = [r["timings"].get("score_batch", float("nan")) for r in ok]
+    def timing(name: str) -> list[float]:
+        return [r["timings"][name] for r in ok if name in r["timings"]]
+
     batch = [r["timings"].get("batch", float("nan")) for r in ok]
     rows = []
     for name, xs in (("closed_at -> scored_at", close_score), ("closed_at -> received here", close_rx),
-                     ("end sent -> received here", end_rx), ("worker: trajectory parse per episode", prep),
-                     ("worker: score_many per batch", batch_ms)):
+                     ("end sent -> received here", end_rx),
+                     ("worker: announcement decode (header + inline trajectory -> arrays)", timing("decode")),
+                     ("worker: reception -> scoring starts (queue, decode)", timing("wait")),
+                     ("worker: trajectory + context per episode (after the decode)", timing("prepare")),
+                     ("worker: score_many per batch", timing("score_batch"))):
         if xs:
             rows.append([layout, name, f"{percentile(xs, 50):.1f}", f"{percentile(xs, 90):.1f}",
                          f"{percentile(xs, 99):.1f}", f"{max(xs):.1f}", f"{statistics.fmean(xs):.1f}", str(len(xs))])
@@ -331,6 +335,7 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
         decode,
         encode,
     )
+    from socnav_stream.worker.core import ScoringCore, read_announcement
 
     scorer = Scorer(model, threads=1)
     _warm(scorer)
@@ -391,12 +396,20 @@ def stage_costs(model: str, n: int) -> list[tuple[str, float, float]]:
             timed("aggregator: of which encode(EpisodeClosed) with the inline trajectory",
                   lambda msg=msg: encode(msg))
             stages.setdefault("(announcement size, KiB)", []).append(len(payload) / 1024)
-            msg = timed("worker: decode(EpisodeClosed) in the Zenoh callback",
-                        lambda payload=payload: decode(EpisodeClosed, payload, 64 << 20))
-            traj = timed("worker: read_trajectory(announcement.trajectory)",
-                         lambda msg=msg: read_trajectory(msg.trajectory))
-            res = timed("worker: Scorer.score_many([episode]) (features + GRU)",
-                        lambda traj=traj: scorer.score_many([(traj, list(CONTEXT))])[0])
+            core = ScoringCore(scorer, lambda k, v: None, ident="stages")
+            timed("worker: ScoringCore.offer + run (what the worker does per announcement, all of it)",
+                  lambda core=core, payload=payload, robot=robot, msg=msg: (
+                      core.offer(keys.closed(FLEET, robot, msg.episode), payload), core.run()))
+            fused = timed("worker: of which the one-pass decode (header as raw JSON + trajectory -> arrays)",
+                          lambda payload=payload: read_announcement(payload))
+            assert fused is not None, "the announcement took the general path"
+            timed("worker: of which the header's wire model (EpisodeClosed without the trajectory)",
+                  lambda fused=fused: decode(EpisodeClosed, fused[0], 64 << 20))
+            episode = fused[1]
+            res = timed("worker: of which Scorer.score_many([episode]) (features + GRU)",
+                        lambda episode=episode: scorer.score_many([(episode, list(CONTEXT))])[0])
+            timed("worker: (for comparison: the pydantic reader of the same trajectory, never on this path)",
+                  lambda payload=payload: read_trajectory(decode(EpisodeClosed, payload, 64 << 20).trajectory))
             out = ScoreResult(fleet=FLEET, robot=robot, episode=msg.episode, model_id=res.model_id, flavour=res.flavour,
                               training_data=res.training_data, feature_mode=res.feature_mode, score=res.value,
                               steps=res.steps, context=res.context.as_dict(),
@@ -473,7 +486,7 @@ def main() -> int:
     print(table(("stage", "median", "max"), [(n, f"{a:.2f}", f"{b:.2f}") for n, a, b in costs]))
     med = {n: a for n, a, _ in costs}
     announce = med["aggregator: of which closed_at -> announcement published"]
-    worker = sum(a for n, a in med.items() if n.startswith("worker:"))
+    worker = med["worker: ScoringCore.offer + run (what the worker does per announcement, all of it)"]
     print(f"uncontended floor of closed_at -> scored_at (closed_at is taken after the trajectory and its grid are "
           f"built): aggregator {announce:.1f} ms (closed_at -> announcement published) + worker {worker:.1f} ms = "
           f"{announce + worker:.1f} ms, plus Zenoh transfer and queueing (phase B of the close, the scene "

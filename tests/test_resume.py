@@ -298,3 +298,31 @@ def test_a_restarted_producer_counts_from_zero_and_without_an_instance_nothing_i
     assert ep.lost_samples == 10 + 2  # robot seq 0..9 and episode seq 0..1 of the new instance
     _c, ep = _second_run(keep, None, 40, first_seq=10)
     assert ep.lost_samples == 0
+
+
+def test_a_gap_the_killed_run_had_not_reported_is_waited_for_again_and_then_reported(tmp_path):
+    """A run saw robot seq 2..3 missing and was killed before its gap window reported them: the resumed
+    episode restores that gap from the journal's sequence numbers (not from memory), so a late sample from
+    a cache still fills it, and what never comes is reported lost at the close."""
+    agg, _sink, _ = make(tmp_path)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in (0, 1, 4, 5, 7):  # 2, 3 and 6 missing
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    agg.suspend()  # killed: nothing reported yet
+    b, sink2, _ = make(tmp_path)
+    b.start()
+    assert [(g.first, g.last) for g in b.robots[(F, R)].seq["robot"].gaps] == [(2, 3), (6, 6)]
+    put(b, "robot", rs(NOW + 0.6, 6))  # recovered from a cache after the restart
+    put(b, "robot", rs(NOW + 0.8, 8))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink2)
+    assert ep.lost_samples == 2 and b.counters["recovered_samples"] == 1
+
+
+def test_holes_already_reported_are_not_reported_twice():
+    from socnav_stream.aggregator.recovery import unreported_holes
+
+    assert unreported_holes({"robot": {0, 1, 4, 5, 9}}, {"robot": 3}) == {"robot": [(7, 8)]}
+    assert unreported_holes({"robot": {0, 1, 4, 5, 9}}, {"robot": 2}) == {"robot": [(6, 8)]}
+    assert unreported_holes({"robot": {0, 1, 4}, "humans": {3}}, {}) == {"robot": [(2, 3)]}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 from collections import OrderedDict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 LOST_TOPIC = "/socnav/lost"
@@ -91,6 +92,12 @@ class StreamSeq:
     last: int | None = None
     gaps: list[_Gap] = field(default_factory=list)
     last_t: float = float("-inf")  # newest sample time seen (a restart is told from a replay by it)
+
+    @classmethod
+    def resumed(cls, last: int, last_t: float, holes: Sequence[tuple[int, int]], now: float) -> StreamSeq:
+        """The state of a resumed episode's stream: its last number, and the `holes` (first, last) among its
+        journalled numbers that were never reported, waited for again from `now`."""
+        return cls(last=last, last_t=last_t, gaps=[_Gap(a, b, now) for a, b in holes])
 
     def see(self, seq: int, rx: float, t: float = float("inf")) -> SeqVerdict:
         """Account for sequence number `seq` of a sample with time `t`, received at `rx`."""

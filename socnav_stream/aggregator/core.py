@@ -79,6 +79,7 @@ _MAX_PENDING = 100_000
 _REANNOUNCE_PER_TICK = 50
 _BULK = frozenset(("robot", "humans", "objects"))  # the high-rate streams; the others are control
 _KEY_CACHE = 100_000  # producer keys remembered with their checked ids (cleared when full)
+_ROBOT_COST = cost("robot", None, b"")  # estimated bytes held per robot sample (`episodes.cost`)
 
 
 Closer = Callable[[Callable[[], None]], Any]
@@ -158,7 +159,7 @@ class Aggregator:
         self._last_sweep = float("-inf")
         self._archived_until: dict[tuple[str, str], float] = {}  # see start(): no episode archived twice
         self._guard_until = float("-inf")
-        self._keys: dict[str, tuple[str, str, str]] = {}  # see handle_sample
+        self._keys: dict[str, tuple[str, str, str, tuple[str, str]]] = {}  # see handle_sample
         self.provisional = ProvisionalFeed(publish, provisional_interval, source, clock.time)
 
     # ------------------------------------------------------------------ errors
@@ -206,23 +207,23 @@ class Aggregator:
         rx_ns = self.clock.time_ns() if rx_ns is None else rx_ns
         if rx > self.position:
             self.position = rx
-        ids = self._keys.get(key)  # (fleet, robot, stream) of a producer key whose ids were checked before
+        ids = self._keys.get(key)  # (fleet, robot, stream, (fleet, robot)) of a key whose ids were checked before
         if ids is None:
             parsed = keys.parse(key)
             if parsed is None or parsed.kind not in STREAM_MODELS:
                 return  # not a producer stream (announcements, scores, errors, other services)
             try:
-                ids = (check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot"), parsed.kind)
+                fleet, robot = check_id(parsed.fleet, "fleet"), check_id(parsed.robot, "robot")
             except InvalidId as exc:
                 self.reject(None, None, key, "bad-key", str(exc), "key")
                 return
             if len(self._keys) >= _KEY_CACHE:
                 self._keys.clear()
-            self._keys[key] = ids
-        fleet, robot, stream = ids
-        state = self.robots.get((fleet, robot))
+            self._keys[key] = ids = (fleet, robot, parsed.kind, (fleet, robot))
+        fleet, robot, stream, robot_key = ids
+        state = self.robots.get(robot_key)
         if state is not None:  # `_state` for a known robot, inlined
-            self.robots.move_to_end((fleet, robot))
+            self.robots.move_to_end(robot_key)
             state.last_rx = rx
         else:
             state = self._state(fleet, robot, key, rx)
@@ -260,15 +261,27 @@ class Aggregator:
         # the sequence number is accounted before this aggregator's own refusals (rate, budget), so what it
         # refuses is reported as refused (`rejected_samples`), never as a gap lost in transit
         seq = getattr(msg, "seq", None)
-        if seq is not None and not latched and not self._sequence(state, stream, seq, rx, msg.t):
-            return
+        if seq is not None and not latched:
+            tracker = state.seq.get(stream)
+            if tracker is not None and tracker.last is not None and seq == tracker.last + 1:
+                tracker.last = seq  # the next one in order: `StreamSeq.see`'s common case, inlined
+                if t > tracker.last_t:
+                    tracker.last_t = t
+            elif not self._sequence(state, stream, seq, rx, t):
+                return
         if not allowed:
             self._throttled(state, key, stream, rx)
             return
-        if not latched and stream in _BULK and not self._within_budget(state, stream, msg, payload, key):
-            if state.episode is not None:
-                state.episode.builder.rejected += 1
-            return
+        if not latched and stream in _BULK:
+            ep = state.episode
+            if ep is not None:
+                r = self.rules  # `_within_budget`'s common case inlined: a robot sample within every budget
+                fits = (stream == "robot" and ep.memory + _ROBOT_COST <= r.max_episode_memory and
+                        state.pre_memory + ep.memory + _ROBOT_COST <= r.max_robot_memory and
+                        self.memory + _ROBOT_COST <= r.max_total_memory)
+                if not fits and not self._within_budget(state, stream, msg, payload, key):
+                    ep.builder.rejected += 1
+                    return
         self.counters["samples"] += 1
         if latched:
             if stream == "env":
@@ -280,8 +293,9 @@ class Aggregator:
             self.machine.dispatch(state, stream, msg, payload, rx, rx_ns)
         except (OSError, ArchiveError) as exc:  # the archive disk: report, keep serving the other robots
             self.reject(fleet, robot, key, "internal", f"archive write failed: {exc}")
-        if state.episode is not None:
-            self._touch(state.episode)
+        ep = state.episode
+        if ep is not None:
+            self._writers[id(ep)] = ep  # `_touch`, inlined
 
     def _throttled(self, state: RobotState, key: str, stream: str, rx: float) -> None:
         """A sample over the robot's rate limit: counted (`throttled`, the episode's `rejected_samples`), and
@@ -766,8 +780,10 @@ class Aggregator:
             ep.flags.append("resumed")
             state.episode = ep
             state.env, state.task = rebuilt.env, rebuilt.task
-            for stream, last in rebuilt.last_seq.items():
-                state.seq[stream] = StreamSeq(last=last, last_t=rebuilt.last_t.get(stream, float("-inf")))
+            now = self.clock.monotonic()
+            for stream, last in rebuilt.last_seq.items():  # with the gaps the previous run had not reported
+                state.seq[stream] = StreamSeq.resumed(last, rebuilt.last_t.get(stream, float("-inf")),
+                                                      rebuilt.holes.get(stream, ()), now)
             self.account(ep.memory)
             self._touch(ep)
             self.counters["episodes_resumed"] += 1

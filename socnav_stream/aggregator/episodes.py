@@ -127,7 +127,9 @@ class EpisodeMachine:
                 self._add(ep, stream, msg, payload, rx_ns)
             return
         if stream == "task":
-            if ep is not None and not same_task(ep.builder.task, msg):
+            # an episode without a task yet (opened by a start, or resumed from a journal cut before its
+            # task was written) takes this one; only a different task closes an episode
+            if ep is not None and ep.builder.task is not None and not same_task(ep.builder.task, msg):
                 self.close(state, "new-task")
                 ep = None
             state.task = (msg, payload, rx_ns)

@@ -7,21 +7,27 @@ frames are exactly the ones `EpisodeBuilder.frames()` gives at close (same rules
 position reached last time, so a delta costs what its own frames cost). Scoring happens elsewhere
 (`socnav_stream.worker.provisional`), never in the aggregator's process.
 
+The message is encoded straight to the bytes `wire.codec.encode(EpisodeFrames(...))` gives (same keys, same
+order, same numbers; tests/test_ingest_provisional.py compares them), with msgspec Structs instead of a dict
+and a pydantic model per frame, so a delta costs about a microsecond per frame.
+
 Known approximation (documented): a task sample timestamped before frames already sent changes their goal
 in the final trajectory, not in the deltas; a changed environment sends the new walls with the next delta.
 """
 
 from __future__ import annotations
 
+import bisect
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from socnav_stream.aggregator.assembly import DEFAULT_SHAPE, EpisodeBuilder
+import msgspec
+
+from socnav_stream.aggregator.assembly import DEFAULT_SHAPE, ROBOT_COLUMNS, EpisodeBuilder, _people
 from socnav_stream.wire import keys
-from socnav_stream.wire.codec import encode
-from socnav_stream.wire.messages import EpisodeFrames
+from socnav_stream.wire.messages import VERSION
 
 DEFAULT_INTERVAL = 10.0
 """Seconds of episode time between provisional deltas (0 disables them)."""
@@ -72,18 +78,14 @@ class ProvisionalFeed:
             if feed.due is None or cutoff < feed.due:
                 continue
             feed.due = cutoff + self.interval
-            frames = self.frames(b, feed, cutoff)
-            if not frames:
+            sequence, count = self.encode_frames(b, feed, cutoff)
+            if not count:
                 continue
             task = b.task
             env = b.env
-            msg = EpisodeFrames(fleet=b.fleet, robot=b.robot, episode=b.episode, start=feed.sent, sequence=frames,
-                                walls=[list(w) for w in env.walls] if env else [],
-                                context=task.context if task else None,
-                                context_values=list(task.context_values) if task and task.context_values else None,
-                                aggregator=self.source, sent_at=self.clock())
-            feed.sent += len(frames)
-            self.publish(keys.frames(b.fleet, b.robot, b.episode), encode(msg))
+            self.publish(keys.frames(b.fleet, b.robot, b.episode),
+                         _ENVELOPE.encode(_envelope(b, feed.sent, sequence, env, task, self.source, self.clock())))
+            feed.sent += count
             self.sent += 1
             n += 1
         if len(seen) != len(self._feeds):
@@ -100,3 +102,135 @@ class ProvisionalFeed:
         """The frames of robot samples from `feed.pos` with t < cutoff, as `EpisodeBuilder.frames()` makes them."""
         out, feed.pos, feed.shape = b.frames_from(feed.pos, cutoff, feed.shape)
         return out
+
+    @staticmethod
+    def encode_frames(b: EpisodeBuilder, feed: _Feed, cutoff: float) -> tuple[bytes, int]:
+        """The JSON array of the frames of robot samples from `feed.pos` with t < cutoff (what `frames` gives,
+        encoded) and their number; advances `feed` like `frames`. The walk is `EpisodeBuilder.frames_from`'s."""
+        series = b.robot_samples
+        times, values, extra = series.times, series.values, series.extra
+        n = len(times)
+        k = feed.pos
+        if k >= n or times[k] >= cutoff:
+            return b"[]", 0
+        shape = feed.shape
+        staleness = b.rules.staleness
+        h_times, h_items = b.humans.times, b.humans.items
+        o_times, o_items = b.objects.times, b.objects.items
+        g_times, g_items = b.tasks.times, b.tasks.items
+        first = times[k]
+        hj, oj, gj = (bisect.bisect_right(h_times, first), bisect.bisect_right(o_times, first),
+                      bisect.bisect_right(g_times, first))
+        nh, no, ng = len(h_times), len(o_times), len(g_times)
+        first_task = b.first_task
+        goal_of: Any = None
+        goal: Any = None
+        people_of, people = -1, _EMPTY  # index of the humans sample `people` was made of (held frames share it)
+        objects_of, objects = -1, _EMPTY
+        out: list[_Frame] = []
+        append, frame, robot = out.append, _Frame, _Robot
+        while k < n and times[k] < cutoff:
+            t = times[k]
+            r_shape, drive = extra[k]
+            if r_shape is not None:
+                shape = r_shape
+            k += 1
+            if k < n and times[k] == t:
+                continue  # same timestamp: keep the sample received last
+            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * (k - 1):ROBOT_COLUMNS * k]
+            while gj < ng and g_times[gj] <= t:
+                gj += 1
+            task = (g_items[gj - 1] if gj else None) or first_task
+            if task is None:
+                g: Any = _Goal("go-to", None, x, y, angle, 0.0, 0.0)
+            else:
+                if task is not goal_of:
+                    goal_of = task
+                    goal = _Goal(task.type, task.human, task.x, task.y, task.angle, task.pos_threshold,
+                                 task.angle_threshold)
+                g = goal
+            while hj < nh and h_times[hj] <= t:
+                hj += 1
+            if hj and t - h_times[hj - 1] <= staleness:
+                if people_of != hj:
+                    people_of, people = hj, _people(h_items[hj - 1])
+                p = people
+            else:
+                p = _EMPTY
+            while oj < no and o_times[oj] <= t:
+                oj += 1
+            if oj and t - o_times[oj - 1] <= staleness:
+                if objects_of != oj:
+                    objects_of, objects = oj, [_Object(i, kind, ox, oy, oa, _Shape(st, w, ln))
+                                               for i, kind, ox, oy, oa, st, w, ln in o_items[oj - 1]]
+                o = objects
+            else:
+                o = _EMPTY
+            append(frame(t, robot(x, y, angle, vx, vy, va, shape, drive or None), g, p, o))
+        feed.pos, feed.shape = k, shape
+        return _SEQUENCE.encode(out), len(out)
+
+
+# the frame format of `EpisodeBuilder.frames_from` (keys in its order), for encoding only
+class _Robot(msgspec.Struct, omit_defaults=True):
+    x: float
+    y: float
+    angle: float
+    speed_x: float
+    speed_y: float
+    speed_a: float
+    shape: Any
+    drive: str | None = None  # only when given (the dict has no "drive" key then)
+
+
+class _Goal(msgspec.Struct):
+    type: str
+    human: Any
+    x: float
+    y: float
+    angle: float
+    pos_threshold: float
+    angle_threshold: float
+
+
+class _Shape(msgspec.Struct):
+    type: str
+    width: float
+    length: float
+
+
+class _Object(msgspec.Struct):
+    id: Any
+    type: str
+    x: float
+    y: float
+    angle: float
+    shape: _Shape
+
+
+class _Frame(msgspec.Struct):
+    timestamp: float
+    robot: _Robot
+    goal: Any
+    people: Any
+    objects: Any
+
+
+_EMPTY: list[Any] = []
+_SEQUENCE = msgspec.json.Encoder()
+_ENVELOPE = msgspec.json.Encoder()
+
+
+def _envelope(b: EpisodeBuilder, start: int, sequence: bytes, env: Any, task: Any, source: str,
+              sent_at: float) -> dict[str, Any]:
+    """The `EpisodeFrames` fields as `encode(EpisodeFrames(...))` writes them (model order, None left out)."""
+    msg: dict[str, Any] = {"v": VERSION, "fleet": b.fleet, "robot": b.robot, "episode": b.episode, "start": start,
+                           "sequence": msgspec.Raw(sequence),
+                           "walls": [[float(v) for v in w] for w in env.walls] if env else []}
+    if task is not None and task.context is not None:
+        msg["context"] = task.context
+    if task is not None and task.context_values:
+        msg["context_values"] = [float(v) for v in task.context_values]
+    msg["aggregator"] = source
+    msg["sent_at"] = float(sent_at)
+    return msg

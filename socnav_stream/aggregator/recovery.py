@@ -13,6 +13,7 @@ MCAP is finished (`finish_committed`), never resumed, and the episode is re-anno
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -63,6 +64,7 @@ class Rebuilt:
     samples: int = 0
     truncated: bool = False
     lost_streams: dict[str, int] = field(default_factory=dict)  # loss reports journalled so far
+    holes: dict[str, list[tuple[int, int]]] = field(default_factory=dict)  # unreported seq gaps (first, last)
 
 
 def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str, str], None] | None = None,
@@ -114,6 +116,7 @@ def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebui
                            rejected_budget=rules.max_rejected_bytes)
     out = Rebuilt(ref, EpisodeBuilder(ref.fleet, ref.robot, ref.episode, rules), writer, truncated=read.truncated)
     b = out.builder
+    seqs: dict[str, set[int]] = {}
     for s in read.samples:
         if s.stream == REJECTED:
             i = s.info or {}
@@ -132,6 +135,7 @@ def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebui
         out.samples += 1
         seq = getattr(msg, "seq", None)
         if seq is not None:
+            seqs.setdefault(s.stream, set()).add(seq)
             out.last_seq[s.stream] = max(seq, out.last_seq.get(s.stream, seq))
             out.last_t[s.stream] = max(msg.t, out.last_t.get(s.stream, msg.t))
         if s.stream == "episode":
@@ -155,10 +159,34 @@ def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebui
         writer.add_foreign(LOST_TOPIC, LOST_SCHEMA_NAME, "jsonschema", LOST_SCHEMA, "json", log_ns, data)
         b.lost += lost[1]
         out.lost_streams[lost[0]] = out.lost_streams.get(lost[0], 0) + lost[1]
+    out.holes = unreported_holes(seqs, out.lost_streams)
     writer.flush()
     os.unlink(recovering)
     log.info("resumed %s (%d samples, %d frames so far%s)", ref.name, out.samples, len(b.robot_samples),
              ", truncated tail" if read.truncated else "")
+    return out
+
+
+def unreported_holes(seqs: dict[str, set[int]], reported: dict[str, int]) -> dict[str, list[tuple[int, int]]]:
+    """Per stream, the gaps (first, last) among the journalled sequence numbers `seqs` beyond the losses
+    the journal already reports (`reported`, counts per stream; the earliest holes are taken as the
+    reported ones): a run killed between seeing a gap and reporting it left these, and the resumed episode
+    waits for them again (recovery may still fill them) and otherwise reports them lost."""
+    out: dict[str, list[tuple[int, int]]] = {}
+    for stream, numbers in seqs.items():
+        ordered = sorted(numbers)
+        holes = [(a + 1, b - 1) for a, b in itertools.pairwise(ordered) if b > a + 1]
+        skip = reported.get(stream, 0)
+        keep: list[tuple[int, int]] = []
+        for first, last in holes:
+            size = last - first + 1
+            if skip >= size:
+                skip -= size
+                continue
+            keep.append((first + skip, last))
+            skip = 0
+        if keep:
+            out[stream] = keep
     return out
 
 

@@ -141,7 +141,9 @@ class AggregatorService(BusService):
         self._fetches: queue.Queue[str | None] = queue.Queue(maxsize=1000)
         self._fetcher: threading.Thread | None = None
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
-        self._order = CausalOrder()  # each robot's messages in the order it sent them, across its streams
+        # each robot's messages in the order it sent them, across its streams; a gap that a producer's send
+        # vector says is still coming is waited for as long as the caches can still deliver it
+        self._order = CausalOrder(vector_hold=self.core.rules.outage_grace)
         self._order_rx = float("-inf")
         self._instances: dict[str, bytes] = {}  # producer key → its instance last passed to `producer_seen`
         self._drops_seen = 0  # bulk-queue drops already answered by giving up the gaps they leave
@@ -254,9 +256,12 @@ class AggregatorService(BusService):
             if item.kind == "miss":
                 ready += self._order.give_up(item.key, now)
         ready += self._order.arrange(list(batch), now)
-        dropped = self.queue_dropped("bulk")  # counted before any later sample was queued: seen by now
+        # counted before any later item was queued: seen by now
+        dropped = self.queue_dropped("bulk") + self.queue_dropped("priority")
         if dropped != self._drops_seen:
             self._drops_seen = dropped
+            for key, order in self.take_dropped_orders():  # exactly what will never come (send vectors)
+                ready += self._order.dropped(key, order, now)
             ready += self._order.give_up_all(now)
         instances = self._instances
         for item in ready:
@@ -276,7 +281,8 @@ class AggregatorService(BusService):
         return ready
 
     def handle_batch(self, batch: Sequence[Inbound]) -> None:
-        """Apply a batch; control messages in receive order relative to the bulk samples."""
+        """Apply a batch: producers' messages in their send order (`_arrange`); control messages without an
+        order attachment in receive order relative to the bulk samples (held until those are applied)."""
         core = self.core
         batch = self._arrange(batch)
         handle, held, known = core.handle_sample, self._held, self._known
@@ -294,7 +300,11 @@ class AggregatorService(BusService):
                 if key[:key.rfind("/")] not in known:
                     self._maybe_fetch(key)
             elif kind == "control":
-                self._held.append(item)
+                if item.extra.__class__ is tuple:  # put in send order by `_arrange` already: apply it now
+                    self._safe(handle, item.key, item.payload, item.rx, item.rx_ns)
+                    self._maybe_fetch(item.key)
+                else:  # no order attachment: held until the bulk samples received before it are applied
+                    self._held.append(item)
             elif kind == "score":
                 self._safe(core.record_score, item.key, item.payload)
             elif kind == "latched":

@@ -18,12 +18,14 @@ Callbacks given to `declare_subscriber` run on Zenoh threads: they must only enq
 from __future__ import annotations
 
 import math
+import struct
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from socnav_stream.errors import BusError
+from socnav_stream.wire.keys import STREAMS
 
 ADV_MARK = "/@adv/"
 """The chunk zenoh.ext puts between a publisher's key and its liveliness token / cache queryable suffix."""
@@ -188,24 +190,32 @@ def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], N
 
 # ----------------------------------------------------------------------------- causal order across streams
 
-def order_attachment(instance: bytes, counter: int) -> bytes:
-    """The attachment a producer puts on every message: its instance id (8 bytes) and robot-wide counter.
+def order_attachment(instance: bytes, counter: int, sent: Sequence[int] | None = None) -> bytes:
+    """The attachment a producer puts on every message: its instance id (8 bytes), robot-wide counter and,
+    optionally, how many messages of each of its streams it had sent before this one (its send vector).
 
     instance: 8 random bytes chosen when the producer starts (a restarted robot is a new instance).
     counter: position of the message among *all* the producer's streams (0, 1, 2, ...).
+    sent: messages sent before this one per stream, in `wire.keys.STREAMS` order (so this message's own
+        index in its stream is ``sent[its stream]``); lets a subscriber tell a gap that Zenoh will still
+        fill (a stream that has not delivered up to there) from one that is gone (`CausalOrder`).
     """
-    return instance + counter.to_bytes(8, "little")
+    head = instance + counter.to_bytes(8, "little")
+    return head if sent is None else head + struct.pack(f"<{len(sent)}I", *sent)
 
 
-def read_order(sample: Any) -> tuple[bytes, int] | None:
-    """(instance, counter) from a sample's order attachment, or None (not from a `Producer`)."""
+def read_order(sample: Any) -> tuple[bytes, int] | tuple[bytes, int, bytes] | None:
+    """(instance, counter) or (instance, counter, packed send vector) from a sample's order attachment, or
+    None (not from a `Producer`)."""
     att = sample.attachment
     if att is None:
         return None
     raw = att.to_bytes()
-    if len(raw) != 16:
-        return None
-    return raw[:8], int.from_bytes(raw[8:], "little")
+    if len(raw) == 16:
+        return raw[:8], int.from_bytes(raw[8:], "little")
+    if len(raw) > 16 and (len(raw) - 16) % 4 == 0:
+        return raw[:8], int.from_bytes(raw[8:16], "little"), raw[16:]
+    return None
 
 
 @dataclass
@@ -215,6 +225,7 @@ class _Source:
     buf: dict[int, tuple[Any, float]] | None = None  # counter -> (item, arrival)
     since: float = 0.0  # when settling began
     settled: float = float("-inf")  # when a miss was reported (`give_up`): what arrived before waits for no gap
+    known: list[int] | None = None  # per stream: newest own index received (or dropped by us) + 1
 
 
 class CausalOrder:
@@ -223,27 +234,37 @@ class CausalOrder:
     Each stream is its own publisher: after a router outage or an aggregator restart, Zenoh recovers each
     one from its cache independently, so an `end` may arrive before the episode's last robot samples, or
     the next episode's samples before it. Items carry the producer's robot-wide counter (`order_attachment`,
-    `extra=(instance, counter)`); `arrange` releases each producer's items in counter order, holding items
-    behind a gap until it is filled (recovery), a miss is reported for the producer (`give_up`) or `hold`
-    seconds pass. A producer seen for the first time (or restarted) is buffered `settle` seconds, so the
-    history a late-joining subscriber fetches is sorted too; a gap among the items of that first `settle`
-    window is waited for up to `history_hold` s (Zenoh delivers a publisher's history when the subscriber's
-    history query completes, which can take seconds on a busy machine or a changing network: giving
-    up sooner would release an episode's `end` before its samples). Items without a counter pass straight
-    through. An older counter (a duplicate from a history replay) passes through; the sequence check drops it.
+    `extra=(instance, counter[, send vector])`); `arrange` releases each producer's items in counter order,
+    holding items behind a gap until it is filled (recovery), a miss is reported for the producer
+    (`give_up`), or a time limit passes. Items without a counter pass straight
+    through; an older counter (a duplicate from a history replay) passes through (the sequence check drops it).
+
+    * A gap is waited for up to `hold` s (up to `history_hold` s among the items of a new or restarted
+      producer's first `settle` s, which are buffered: Zenoh delivers a publisher's history when the
+      subscriber's history query completes, seconds on a busy machine), or until a miss is reported.
+    * **With a send vector** (producers of this package), the head item's vector says how many messages
+      of each stream preceded it: while one stream has not delivered that far (its history or recovery is
+      late), what preceded is certainly still missing and is waited for up to `vector_hold` s instead.
+      (Once every stream has delivered that far the gap may still be filling, because Zenoh does not
+      always deliver a late-joined publisher's history before its live samples: the time limits apply.)
 
     hold: longest wait for a gap (s). settle: buffering of a new producer (s). history_hold: longest wait
-    for a gap among a new producer's first items (s). source_of: the producer key of an item (default: its
-    key without the last chunk, i.e. ``socnav/<fleet>/<robot>``).
+    for a gap among a new producer's first items (s). vector_hold: longest wait for a gap that a send vector
+    says is still coming (s; default the producers' 30 s cache: what is not recovered by then is not).
+    source_of: the producer key of an item (default: its key without the last chunk, i.e.
+    ``socnav/<fleet>/<robot>``). streams: stream names in send-vector order.
     """
 
     def __init__(self, hold: float = 3.0, settle: float = 2.0, max_sources: int = 100_000,
-                 source_of: Callable[[str], str] | None = None, history_hold: float = 6.0) -> None:
+                 source_of: Callable[[str], str] | None = None, history_hold: float = 6.0,
+                 vector_hold: float = 30.0, streams: Sequence[str] = STREAMS) -> None:
         self.hold = hold
         self.settle = settle
         self.history_hold = max(history_hold, hold)
+        self.vector_hold = vector_hold
         self.max_sources = max_sources
         self.source_of = source_of or (lambda key: key.rsplit("/", 1)[0])
+        self._stream_index = {name: i for i, name in enumerate(streams)}
         self._sources: dict[str, _Source] = {}
         self.held = 0
         self.gaps_given_up = 0
@@ -254,17 +275,20 @@ class CausalOrder:
         touched: dict[str, None] = {}  # in first-touch order: release order is deterministic
         for item in items:
             order = item.extra
-            if not (isinstance(order, tuple) and len(order) == 2 and isinstance(order[1], int)):
+            if not (isinstance(order, tuple) and len(order) in (2, 3) and isinstance(order[1], int)):
                 out.append(item)
                 continue
-            instance, counter = order
-            src = self.source_of(item.key)
+            instance, counter = order[0], order[1]
+            key = item.key
+            src = self.source_of(key)
             st = self._sources.get(src)
             if st is None or st.instance != instance:  # new or restarted producer: settle first
                 st = self._sources[src] = _Source(instance, None, {}, now)
                 if len(self._sources) > self.max_sources:
                     self._flush(next(iter(self._sources)), out)
             assert st.buf is not None
+            if len(order) == 3:  # a send vector: this stream has delivered up to this message
+                self._see(st, key, order[2])
             if st.next is not None and counter < st.next:
                 out.append(item)  # older than what was released: a duplicate (or a very late straggler)
                 continue
@@ -295,7 +319,8 @@ class CausalOrder:
 
     def give_up_all(self, now: float) -> list[Any]:
         """Release what waits behind every producer's gaps now (the subscriber knows they will not be filled,
-        e.g. it dropped samples itself on a full queue); producers still settling keep settling."""
+        e.g. it dropped samples itself on a full queue); producers still settling keep settling. Call
+        `dropped` first for the dropped items with send vectors, so what follows them waits for no more."""
         out: list[Any] = []
         if self.held:
             for src, st in self._sources.items():
@@ -304,6 +329,43 @@ class CausalOrder:
                     self._release(src, now, out)
         return out
 
+    def dropped(self, key: str, order: Any, now: float) -> list[Any]:
+        """A producer item that the subscriber dropped itself (full queue): with a send vector it counts as
+        delivered for its stream, so nothing waits `vector_hold` for it; returns what that releases."""
+        out: list[Any] = []
+        if not (isinstance(order, tuple) and len(order) == 3):
+            return out
+        src = self.source_of(key)
+        st = self._sources.get(src)
+        if st is None or st.instance != order[0]:
+            return out
+        self._see(st, key, order[2])
+        if st.buf:
+            self._release(src, now, out)
+        return out
+
+    def _see(self, st: _Source, key: str, vec: bytes) -> None:
+        """Note that `key`'s stream delivered (or lost) the message with send vector `vec`."""
+        idx = self._stream_index.get(key[key.rfind("/") + 1:])
+        if idx is not None and 4 * idx + 4 <= len(vec):
+            known = st.known
+            if known is None:
+                known = st.known = [0] * (len(vec) // 4)
+            own = int.from_bytes(vec[4 * idx:4 * idx + 4], "little") + 1
+            if own > known[idx]:
+                known[idx] = own
+
+    @staticmethod
+    def _complete(st: _Source, item: Any) -> bool | None:
+        """Whether every message that preceded `item` has been delivered or is gone (None: no vector)."""
+        order = item.extra
+        known = st.known
+        if len(order) != 3 or known is None:
+            return None
+        vec = order[2]
+        n = min(len(known), len(vec) // 4)
+        return all(int.from_bytes(vec[4 * i:4 * i + 4], "little") <= known[i] for i in range(n))
+
     def _release(self, src: str, now: float, out: list[Any]) -> None:
         st = self._sources[src]
         buf = st.buf
@@ -311,7 +373,11 @@ class CausalOrder:
         if st.next is None:
             if now - st.since < self.settle:
                 return
-            st.next = min(buf) if buf else 0
+            head = min(buf) if buf else 0
+            if buf and buf[head][1] > st.settled and now - st.since < max(self.vector_hold, self.hold) and \
+                    self._complete(st, buf[head][0]) is False:
+                return  # a stream has not delivered what preceded the first item yet (its history is late)
+            st.next = head
         while buf:
             if st.next in buf:
                 out.append(buf.pop(st.next)[0])
@@ -319,8 +385,11 @@ class CausalOrder:
                 st.next += 1
                 continue
             head = min(buf)
-            arrived = buf[head][1]
-            wait = self.history_hold if arrived < st.since + self.settle else self.hold
+            item, arrived = buf[head]
+            if self._complete(st, item) is False:
+                wait = max(self.vector_hold, self.hold)  # a stream has not delivered that far: still coming
+            else:
+                wait = self.history_hold if arrived < st.since + self.settle else self.hold
             if arrived > st.settled and now - arrived < wait:
                 return  # a gap behind a recent item: wait for the transport to recover it
             self.gaps_given_up += 1

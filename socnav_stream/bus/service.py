@@ -38,8 +38,9 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
+
+import msgspec
 
 from socnav_stream.bus.session import undeclare_all
 from socnav_stream.wire import keys
@@ -48,11 +49,12 @@ from socnav_stream.wire.messages import ErrorRecord, ServiceStatus
 
 log = logging.getLogger("socnav.bus")
 QUEUES = ("priority", "bulk")
+_DROPPED_ORDERS = 100_000  # dropped items' order attachments kept for the processing thread
 
 
-@dataclass(slots=True)
-class Inbound:
-    """One received item, as the processing thread sees it.
+class Inbound(msgspec.Struct):
+    """One received item, as the processing thread sees it (a msgspec Struct: made in C, about half the cost of
+    a slotted dataclass, on the Zenoh callback thread for every sample).
 
     kind: what the service declared it as (`subscribe(..., kind)`), or "alive"/"lost" for liveliness.
     key: the key expression it arrived on.
@@ -113,6 +115,8 @@ class _Inbox:
         self.queues: dict[str, deque[Inbound]] = {q: deque() for q in QUEUES}
         self.capacity = dict(capacity)
         self.dropped = dict.fromkeys(QUEUES, 0)
+        # (key, order attachment) of the last dropped producer items (`BusService.take_dropped_orders`)
+        self.dropped_orders: deque[tuple[str, Any]] = deque(maxlen=_DROPPED_ORDERS)
         self.closed = False
         self.takers = 0  # threads waiting in `take` (a put wakes one only then: notify is not free)
         self.putters = 0  # callbacks blocked in `put` on a full queue
@@ -129,6 +133,8 @@ class _Inbox:
                         self.putters -= 1
                 if len(q) >= self.capacity[queue]:
                     self.dropped[queue] += 1
+                    if item.extra.__class__ is tuple:  # a producer's order attachment: what never comes
+                        self.dropped_orders.append((item.key, item.extra))
                     return False
             q.append(item)
             if self.takers:
@@ -540,6 +546,17 @@ class BusService:
             self._throttle("status", logging.ERROR, "%s: status() failed", self.ident, exc_info=True)
             return
         self.publish(keys.status(self.role, self.ident), encode(st))
+
+    def take_dropped_orders(self) -> list[tuple[str, Any]]:
+        """(key, order attachment) of producer items the queues dropped since the last call (the most recent
+        `_DROPPED_ORDERS`): lets `CausalOrder` know exactly which messages will never come."""
+        out = []
+        pop = self._inbox.dropped_orders.popleft
+        try:
+            while True:
+                out.append(pop())
+        except IndexError:
+            return out
 
     def queue_dropped(self, queue: str) -> int:
         """Items `queue` dropped so far (counted before any later item is queued)."""

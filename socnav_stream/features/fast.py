@@ -158,8 +158,9 @@ def _long_digit_run(data: bytes) -> bool:
     return False
 
 
-def fast_episode(data: bytes) -> ParsedEpisode | None:
-    """The shortcut alone: the episode of plainly valid, canonical JSON bytes, or None to defer to pydantic."""
+def plain_json(data: bytes) -> bytes | None:
+    """`data` without a BOM if msgspec may decode it exactly as `json.loads` would, else None (a digit run
+    beyond Python's int-parsing limit, bytes that are not UTF-8)."""
     if data.startswith(_BOM):
         data = data[3:]
     if _LONG_RUN and _long_digit_run(data):
@@ -169,10 +170,27 @@ def fast_episode(data: bytes) -> ParsedEpisode | None:
             data.decode("utf-8")
         except UnicodeDecodeError:
             return None
+    return data
+
+
+def fast_episode(data: bytes) -> ParsedEpisode | None:
+    """The shortcut alone: the episode of plainly valid, canonical JSON bytes, or None to defer to pydantic."""
+    plain = plain_json(data)
+    if plain is None:
+        return None
     try:
-        raw = _DECODER.decode(data)
+        raw = _DECODER.decode(plain)
     except (msgspec.DecodeError, RecursionError):  # msgspec.ValidationError is a DecodeError
         return None
+    return episode_of(raw)
+
+
+# the decoded struct, for decoders that hold a trajectory inside a larger message (the worker's announcement)
+TrajectoryStruct = _Trajectory
+
+
+def episode_of(raw: _Trajectory) -> ParsedEpisode | None:
+    """The episode of a decoded `TrajectoryStruct`, or None to defer to pydantic (as `fast_episode`)."""
     if isinstance(raw.walls, msgspec.UnsetType) or not raw.sequence:
         return None
     grid = raw.grid

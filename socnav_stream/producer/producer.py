@@ -46,6 +46,7 @@ from socnav_stream.wire.messages import (
 
 PersonLike = PersonMsg | dict[str, Any] | Sequence[float]
 _BULK = frozenset(("robot", "humans", "objects"))
+_STREAM_INDEX = {name: i for i, name in enumerate(keys.STREAMS)}  # send-vector positions
 
 
 def _person(p: PersonLike) -> PersonMsg:
@@ -95,6 +96,7 @@ class Producer:
         self._seq = dict.fromkeys(keys.STREAMS, 0)
         self._instance = os.urandom(8)  # with `_order`, the attachment that lets a subscriber restore send order
         self._order = 0
+        self._sent = [0] * len(keys.STREAMS)  # messages sent per stream (the send vector)
         self._order_lock = threading.Lock()
         self._lock = threading.Lock()
         self._queryables = [session.declare_queryable(keys.stream(self.fleet, self.robot_id, s), self._answer)
@@ -133,11 +135,16 @@ class Producer:
         self._put(stream, payload)
 
     def _put(self, stream: str, payload: bytes) -> None:
-        # the robot-wide counter lets the aggregator restore the order across streams after recovery
+        # the robot-wide counter and the send vector (messages sent before this one, per stream) let the
+        # aggregator restore the order across streams after recovery, and tell a gap Zenoh will still
+        # fill from one that is gone (bus.advanced.CausalOrder)
         with self._order_lock:
             order = self._order
             self._order += 1
-            self._pubs[stream].put(payload, attachment=order_attachment(self._instance, order))
+            sent = self._sent
+            attachment = order_attachment(self._instance, order, sent)
+            sent[_STREAM_INDEX[stream]] += 1
+            self._pubs[stream].put(payload, attachment=attachment)
 
     def publish_raw(self, stream: str, payload: bytes) -> None:
         """Send bytes unvalidated (for tests and bridges that already hold encoded samples).

@@ -5,7 +5,13 @@
 
 * **Decoding** happens here, on the processing thread, never in a Zenoh callback, and only by the
   episode's owner (chosen from the key's ids). Ids in the key and in the body must be valid
-  (`keys.check_id`) and equal; output keys and file names use only those ids.
+  (`keys.check_id`) and equal; output keys and file names use only those ids. An inline trajectory is
+  decoded with the header in one pass (`read_announcement`: header fields as raw JSON for the wire model,
+  the trajectory straight into the fast reader's arrays); anything unusual takes the general path
+  (`split_inline`, the wire model, `features.fast.parse_episode`), which words every error.
+* **Order on the processing thread**: a batch's results are published first, then recorded (archive
+  score record, catalogue); each result carries ``timings_ms`` ``decode`` (the announcement's decode),
+  ``wait`` (reception → scoring starts, with the decode), ``prepare`` and ``score_batch``.
 * **Choosing**: an `assign.Rendezvous` (failover over live workers) or `assign.StaticShard` decides the
   owner of each episode. Episodes of other live workers are remembered (bounded) so that when their
   owner's token disappears, the new owner scores them — unless a score for them has been seen.
@@ -43,7 +49,7 @@ import msgspec
 
 from socnav_stream.archive import EpisodeRef, ScoreStore
 from socnav_stream.errors import ContextError, InvalidId, SocnavError, UnknownContextError, UnreadableFileError
-from socnav_stream.features.fast import parse_episode
+from socnav_stream.features.fast import ParsedEpisode, TrajectoryStruct, episode_of, parse_episode, plain_json
 from socnav_stream.sn26.scorer import Scorer
 from socnav_stream.spec.reading import parse_json_bytes, parse_trajectory
 from socnav_stream.wire import keys
@@ -65,7 +71,11 @@ class _Job:
     since: float = 0.0  # monotonic time it was queued or remembered
     raw: bytes | None = None  # a remembered announcement of another worker, undecoded (None: too big to keep)
     ref: EpisodeRef | None = None
-    inline: bytes | None = None  # the announcement's inline trajectory, as JSON bytes (fast reader)
+    inline: ParsedEpisode | bytes | None = None  # the announcement's inline trajectory: decoded, or its JSON bytes
+    decoded: Any = None  # what the one-pass decode built: freed with the job, after its result is published
+    received: float | None = None  # monotonic time the announcement was received (for `timings_ms`)
+    decode_ms: float = 0.0  # time its decode took (header and inline trajectory)
+    wait_ms: float | None = None  # from `received` to the start of its scoring
 
     @property
     def size(self) -> int:
@@ -88,12 +98,48 @@ def split_inline(payload: bytes) -> tuple[bytes, bytes | None]:
     """
     try:
         data = bytes(_SPLIT.decode(payload).trajectory)
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        return payload, None  # malformed: the wire model's decode says why
+    except (msgspec.DecodeError, RecursionError):  # msgspec.ValidationError is a DecodeError
+        return payload, None  # malformed (or nested too deeply): the wire model's decode says why
     at = payload.find(data)
     if data == b"null" or at < 0 or payload.find(data, at + 1) >= 0:
         return payload, None
     return payload[:at] + b"null" + payload[at + len(data):], data
+
+
+_HEADER_FIELDS = tuple(n for n in EpisodeClosed.model_fields if n != "trajectory")
+assert all(f.alias is None for f in EpisodeClosed.model_fields.values())  # the JSON keys are the field names
+_NO_RAW = msgspec.Raw(b"")
+_Announcement = msgspec.defstruct(
+    "_Announcement", [*((n, msgspec.Raw, _NO_RAW) for n in _HEADER_FIELDS), ("trajectory", TrajectoryStruct | None,
+                                                                            None)], gc=False)
+_ANNOUNCEMENT = msgspec.json.Decoder(_Announcement)
+
+
+def read_announcement(payload: bytes) -> tuple[bytes, ParsedEpisode, Any] | None:
+    """Decode an announcement with an inline trajectory in one pass: (its header as JSON without the
+    trajectory, for the wire model; the trajectory's arrays; the decoded structs, which the caller may keep
+    to free them later: that takes ~5 % of the decode), or None to take the general path
+    (`split_inline`, then the wire model and `parse_episode`): no inline trajectory, or anything the fast
+    reader defers (the general path then gives every error message).
+
+    One msgspec decode reads the header fields as raw JSON and the trajectory into the fast reader's
+    structs, so the bytes are scanned once and no pydantic object is built per frame. The arrays are the
+    ones `parse_episode` builds from the trajectory's bytes: the same structs, and the same checks of the
+    bytes (`plain_json`, here over the whole announcement: it can only defer more often)."""
+    plain = plain_json(payload)
+    if plain is None or len(plain) != len(payload):  # a BOM: the general path says what the wire model says
+        return None
+    try:
+        ann = _ANNOUNCEMENT.decode(payload)
+    except (msgspec.DecodeError, RecursionError):
+        return None
+    if ann.trajectory is None:
+        return None
+    episode = episode_of(ann.trajectory)
+    if episode is None:
+        return None
+    parts = [b'"%s":%s' % (n.encode(), bytes(raw)) for n in _HEADER_FIELDS if (raw := getattr(ann, n)) != _NO_RAW]
+    return b"{" + b",".join(parts) + b"}", episode, ann
 
 
 class _Unavailable(SocnavError):
@@ -182,9 +228,11 @@ class ScoringCore:
 
     # ------------------------------------------------------------------ inputs
 
-    def offer(self, key: str, payload: bytes) -> str:
+    def offer(self, key: str, payload: bytes, received: float | None = None) -> str:
         """Take one announcement (raw bytes as received on `key`); returns what was decided:
         "queued", "deferred", "other", "duplicate" or "malformed".
+        received: its reception time on the `monotonic` clock, if known (results then give the time from
+        reception to the start of scoring as ``timings_ms["wait"]``).
 
         The owner is chosen from the key's (validated) ids, so only the owner decodes the body; another
         worker keeps the raw bytes (bounded) in case it has to take the episode over."""
@@ -201,25 +249,41 @@ class ScoringCore:
             if self.assign.failover:
                 self._remember_pending(_Job(eid, None, "announce", owner, self.monotonic(), raw=payload))
             return "other"
+        t0 = time.perf_counter()
         decoded = self._decode(key, eid, payload)
         if decoded is None:
             return "malformed"
-        return self._enqueue(_Job(eid, decoded[0], "announce", owner, self.monotonic(), inline=decoded[1]))
+        keep = decoded[2] if len(self.queue) < self.max_batch else None  # freed later only in a short queue
+        return self._enqueue(_Job(eid, decoded[0], "announce", owner, self.monotonic(), inline=decoded[1],
+                                  decoded=keep, received=received,
+                                  decode_ms=(time.perf_counter() - t0) * 1e3))
 
-    def _decode(self, key: str, eid: EpisodeId, payload: bytes) -> tuple[EpisodeClosed, bytes | None] | None:
+    def _decode(self, key: str, eid: EpisodeId, payload: bytes) \
+            -> tuple[EpisodeClosed, ParsedEpisode | bytes | None, Any] | None:
         try:
             if len(payload) > ANNOUNCEMENT_MAX_BYTES:
                 raise Rejection("", f"announcement of {len(payload)} bytes exceeds {ANNOUNCEMENT_MAX_BYTES}",
                                 "oversize")
-            head, inline = split_inline(payload)
-            msg = decode(EpisodeClosed, head, ANNOUNCEMENT_MAX_BYTES)
+            fused = read_announcement(payload)
+            decoded = None
+            try:
+                if fused is not None:
+                    head, inline, decoded = fused
+                else:
+                    head, inline = split_inline(payload)
+                msg = decode(EpisodeClosed, head, ANNOUNCEMENT_MAX_BYTES)
+            except Rejection:
+                if fused is None:
+                    raise
+                head, inline = split_inline(payload)  # the general path words the header's rejection
+                msg = decode(EpisodeClosed, head, ANNOUNCEMENT_MAX_BYTES)
             if (msg.fleet, msg.robot, msg.episode) != eid:
                 raise Rejection("episode", f"the body names {msg.fleet}/{msg.robot}/{msg.episode}, the key "
                                            f"{'/'.join(eid)}", "bad-key")
         except Rejection as exc:
             self._malformed(key, exc)
             return None
-        return msg, inline
+        return msg, inline, decoded
 
     def _malformed(self, key: str, exc: Exception) -> str:
         self.counters["malformed"] += 1
@@ -229,12 +293,14 @@ class ScoringCore:
     def seen_score(self, key: str, payload: bytes) -> None:
         """A score result published by any worker: the episode is done for that model (never scored again)."""
         try:
-            res = decode(ScoreResult, payload)
             parsed = keys.parse(key)
             if parsed is None or parsed.kind != "score":
                 raise Rejection("key", f"unexpected key {key[:200]!r} for a score")
             eid = (keys.check_id(parsed.fleet, "fleet"), keys.check_id(parsed.robot, "robot"),
                    keys.check_id(parsed.episode or "", "episode"))
+            if eid in self.done:
+                return  # e.g. this worker's own result coming back: nothing to learn, no decode
+            res = decode(ScoreResult, payload)
         except (Rejection, InvalidId):
             return  # not ours to police: the aggregator and exporters report malformed results
         if (res.fleet, res.robot, res.episode) != eid or res.model_id != self.model_id or eid in self.done:
@@ -270,7 +336,7 @@ class ScoringCore:
                 job.raw = None
                 if decoded is None:
                     continue
-                job.msg, job.inline = decoded
+                job.msg, job.inline, job.decoded = decoded
             job.source, job.owner = "takeover", owner
             self._enqueue(job)
             taken += 1
@@ -386,6 +452,10 @@ class ScoringCore:
 
     def _score(self, batch: list[_Job]) -> int:
         t0 = time.perf_counter()
+        started = self.monotonic()
+        for job in batch:
+            if job.received is not None:
+                job.wait_ms = (started - job.received) * 1e3
         todo: list[tuple[_Job, Any, Any]] = []
         published = 0
         for job in batch:
@@ -413,6 +483,7 @@ class ScoringCore:
         results = self.scorer.score_many([(traj, ctx) for _, traj, ctx in todo], names=[j.eid[2] for j, _, _ in todo])
         t2 = time.perf_counter()
         timings = {"prepare": (t1 - t0) * 1e3 / len(todo), "score_batch": (t2 - t1) * 1e3, "batch": float(len(todo))}
+        unrecorded: list[tuple[_Job, ScoreResult]] = []  # every result of the batch goes out before any record
         for (job, _, _), res in zip(todo, results, strict=True):
             msg = job.msg
             out = ScoreResult(
@@ -423,7 +494,9 @@ class ScoringCore:
                 metrics={k: (v if v == v and abs(v) != float("inf") else None) for k, v in res.metrics.items()},
                 reason=msg.reason if msg else "", closed_at=msg.closed_at if msg else 0.0,
                 scored_at=self.clock(), worker=self.ident)
-            published += self._result(job, out, timings)
+            published += self._result(job, out, timings, unrecorded)
+        for job, out in unrecorded:
+            self._record(job, out)
         return published
 
     def _failure(self, job: _Job, reason: str) -> ScoreResult:
@@ -434,21 +507,33 @@ class ScoringCore:
                            error=reason, reason=msg.reason if msg else "", closed_at=msg.closed_at if msg else 0.0,
                            scored_at=self.clock(), worker=self.ident)
 
-    def _result(self, job: _Job, out: ScoreResult, timings: dict[str, float]) -> int:
+    def _result(self, job: _Job, out: ScoreResult, timings: dict[str, float],
+                unrecorded: list[tuple[_Job, ScoreResult]] | None = None) -> int:
+        """Publish one result (a score at once, before any bookkeeping), then record it in the archive and
+        the catalogue, or append it to `unrecorded` for the caller to record."""
         out.timings_ms = dict(timings)
+        if job.decode_ms:
+            out.timings_ms["decode"] = job.decode_ms
+        if job.wait_ms is not None:
+            out.timings_ms["wait"] = job.wait_ms
         payload = encode(out)
         eid = job.eid
+        if out.score is not None:
+            self.publish(keys.score(*eid), payload)
         self._done(eid, payload)
         if out.score is None:
             self.counters["failed"] += 1
             self._error(eid, out.error or "no score")
+            self.publish(keys.score(*eid), payload)  # after the error record, as always
         else:
             self.counters["scored"] += 1
             log.info("scored %s/%s/%s: %.3f (%s, %s)", *eid, out.score, self.model_id, job.source)
         if out.closed_at:
             self.last_lag = out.scored_at - out.closed_at
-        self.publish(keys.score(*eid), payload)
-        self._record(job, out)
+        if unrecorded is None:
+            self._record(job, out)
+        else:
+            unrecorded.append((job, out))
         return 1
 
     def _record(self, job: _Job, out: ScoreResult) -> None:
@@ -470,6 +555,8 @@ class ScoringCore:
 
     def _trajectory(self, job: _Job) -> Any:
         msg = job.msg
+        if isinstance(job.inline, ParsedEpisode):
+            return job.inline  # decoded with the announcement
         if job.inline is not None:
             return parse_episode(job.inline, "/".join(job.eid))  # bytes → arrays, no per-frame objects
         if msg is not None and msg.trajectory is not None:

@@ -23,6 +23,7 @@ closes). Provisional results are never recorded as scores: they have their own k
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -336,29 +337,44 @@ class ProvisionalService(BusService):
     session: an open Zenoh session; scorer: the SN26 scorer (shared with the worker: onnxruntime sessions
     are thread-safe); key_exprs: the worker's key expressions; ident: service id; owner: optional
     `(fleet, robot, episode) -> worker id` with `me` (score only the episodes this worker owns).
+    subscribe_closed: subscribe to the announcements itself; False: the worker beside it passes their keys
+        to `closed_seen` (from its Zenoh callback: the same moment, without a second copy of each payload).
+    idle: optional event set while the final scoring beside it has nothing to do: a delta waits for it (at
+        most `yield_s` seconds), so a provisional score never competes with a close for the GIL.
     """
 
     def __init__(self, session: Any, scorer: Scorer | Callable[[], Scorer], *,
                  key_exprs: tuple[str, ...] = ("socnav/**",), ident: str | None = None,
-                 owner: Callable[[str, str, str], str] | None = None, me: str = "", queue_size: int = 2000) -> None:
+                 owner: Callable[[str, str, str], str] | None = None, me: str = "", queue_size: int = 2000,
+                 subscribe_closed: bool = True, idle: threading.Event | None = None, yield_s: float = 0.25) -> None:
         owns = (lambda f, r, e: owner(f, r, e) == me) if owner is not None else None
         self.core = ProvisionalCore(scorer, self.publish, ident=ident or "provisional", owns=owns)
         super().__init__(session, role="worker", ident=ident, priority_size=1000, bulk_size=queue_size,
                          publish_status=False, token=False, counters=self.core.counters)
         self.key_exprs = key_exprs
+        self.subscribe_closed = subscribe_closed
+        self.idle = idle
+        self.yield_s = yield_s
         self._next_expire = 0.0
 
     def on_start(self) -> None:
         for kx in sorted({_narrow(k, "frames") for k in self.key_exprs}):
             self.subscribe(kx, "frames")  # bulk: a full queue drops deltas, never blocks Zenoh
-        for kx in sorted({_narrow(k, "closed") for k in self.key_exprs}):
-            self.subscribe(kx, "closed", priority=True)
+        if self.subscribe_closed:
+            for kx in sorted({_narrow(k, "closed") for k in self.key_exprs}):
+                self.subscribe(kx, "closed", priority=True)
+
+    def closed_seen(self, key: str) -> None:
+        """An announcement on `key` was received (any thread, O(1)): its cache is dropped."""
+        self.post("closed", key=key)
 
     def handle_batch(self, batch: list[Inbound]) -> None:  # type: ignore[override]
         for item in batch:  # priority (closed) items come first: a delta behind its close is ignored
             if item.kind == "closed":
                 self._safe(self.core.closed, item.key)
             else:
+                if self.idle is not None:
+                    self.idle.wait(self.yield_s)
                 self._safe(self.core.offer, item.key, item.payload)
 
     def tick(self, now: float) -> None:

@@ -32,6 +32,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -130,8 +131,11 @@ class WorkerService(BusService):
         self._next_scan: float | None = None
         self._scan_all = False
         self.context_table = context_table
+        self.idle = threading.Event()  # set while no announcement waits to be scored (the provisional stage yields)
+        self.idle.set()
         self.provisional = ProvisionalService(session, lambda: self.scorer, key_exprs=self.key_exprs,
-                                              ident=f"{ident[:59]}-prov", owner=assign.owner, me=ident) \
+                                              ident=f"{ident[:59]}-prov", owner=assign.owner, me=ident,
+                                              subscribe_closed=False, idle=self.idle) \
             if provisional else None
         self.model_sha: str | None = None
         self.model_file: str | None = str(getattr(scorer, "path", "")) or None
@@ -146,8 +150,17 @@ class WorkerService(BusService):
     def on_start(self) -> None:
         if self.catalogue is not None:
             self.catalogue.start()
+        enqueue = self.sample_callback("closed", priority=True)
+        idle, prov = self.idle, self.provisional
+
+        def on_closed(sample: Any) -> None:  # the Zenoh callback: O(1), as every callback
+            idle.clear()
+            if prov is not None:
+                prov.closed_seen(str(sample.key_expr))
+            enqueue(sample)
+
         for pattern in self._closed_patterns:
-            self.subscribe(pattern, "closed", priority=True)
+            self.declare(self.session.declare_subscriber(pattern, on_closed))
         for pattern in sorted({_narrow(k, "score") for k in self.key_exprs}):
             self.subscribe(pattern, "score", priority=True)
         if isinstance(self.core.assign, Rendezvous):
@@ -228,10 +241,12 @@ class WorkerService(BusService):
         for item in batch:
             self._safe(self._handle_one, item)
         self._safe(self.core.run)
+        if not self.core.queue and not self.queue_depth("priority"):
+            self.idle.set()
 
     def _handle_one(self, item: Inbound) -> None:
         if item.kind == "closed":
-            self.core.offer(item.key, item.payload)
+            self.core.offer(item.key, item.payload, item.rx)
         elif item.kind == "model":
             scorer, path, sha = item.extra
             old = self.core.switch(scorer)
@@ -268,6 +283,8 @@ class WorkerService(BusService):
                 self._safe(self.core.catch_up)
             self.core.expire()
         self._safe(self.core.run)
+        if not self.core.queue and not self.queue_depth("priority"):
+            self.idle.set()  # also after a dropped announcement: the provisional stage never waits for nothing
 
     def rescan(self, all_ages: bool = False) -> None:
         """Make the processing thread scan the archive for unscored episodes at its next tick (all_ages:
