@@ -148,6 +148,8 @@ class _Series:
 
 _PLAIN = (None, None)
 ROBOT_COLUMNS = 6  # x, y, angle, speed_x, speed_y, speed_a
+FrameRow = tuple[float, int, Any, int, int, Any, Any]
+"""One frame as `EpisodeBuilder.frame_rows` walks it: (t, robot sample, task, humans, objects, shape, drive)."""
 
 
 class _RobotSeries:
@@ -290,35 +292,31 @@ class EpisodeBuilder:
         """Every frame of the episode (one per robot sample time, the rules in the module docstring)."""
         return self.frames_from(0, float("inf"), DEFAULT_SHAPE.model_dump())[0]
 
-    def frames_from(self, start: int, cutoff: float, shape: dict[str, Any]) -> tuple[list[dict[str, Any]], int,
-                                                                                      dict[str, Any]]:
-        """The frames of robot samples `start`, ... with t < `cutoff`.
-
-        start: index of the first robot sample; cutoff: producer time the frames stay below; shape: the robot
-        shape in force before `start`. Returns (frames, index of the next sample, shape in force after them),
-        so a caller can build the frames in pieces (provisional deltas) exactly as `frames()` builds them.
-        """
-        out: list[dict[str, Any]] = []
+    def frame_rows(self, start: int, cutoff: float, shape: Any) -> tuple[list[FrameRow], int, Any]:
+        """The frames of robot samples `start`, ... with t < `cutoff`, as rows (the one walk behind
+        `frames_from` and the provisional feed's encoder): (t, i, task, h, o, shape, drive) with i the robot
+        sample (its values at ``ROBOT_COLUMNS * i``), task the one in force (None: none yet), h / o one past the
+        humans / objects sample in force (0: none, or more than `staleness` older), shape the footprint in
+        force and drive the sample's drive. Returns (rows, index of the next sample, shape in force after)."""
+        rows: list[FrameRow] = []
         series = self.robot_samples
-        times, values, extra = series.times, series.values, series.extra
+        times, extra = series.times, series.extra
         n = len(times)
         k = start
         if k >= n or times[k] >= cutoff:
-            return out, k, shape
+            return rows, k, shape
         staleness = self.rules.staleness
         # the humans/objects/task in force are found by walking each series along the (sorted) frame times:
         # index j of a series is bisect_right(series.times, t), so j - 1 is its latest sample not newer than t
         # (ties: the one received last); a humans/objects sample more than `staleness` older is not used
-        h_times, h_items = self.humans.times, self.humans.items
-        o_times, o_items = self.objects.times, self.objects.items
+        h_times, o_times = self.humans.times, self.objects.times
         g_times, g_items = self.tasks.times, self.tasks.items
         first = times[k]
         hj, oj, gj = (bisect.bisect_right(h_times, first), bisect.bisect_right(o_times, first),
                       bisect.bisect_right(g_times, first))
         nh, no, ng = len(h_times), len(o_times), len(g_times)
         first_task = self.first_task
-        goal_of: Any = None  # the task whose goal dict `goal_base` is
-        goal_base: dict[str, Any] = {}
+        append = rows.append
         while k < n and times[k] < cutoff:
             t = times[k]
             r_shape, drive = extra[k]
@@ -327,10 +325,33 @@ class EpisodeBuilder:
             k += 1
             if k < n and times[k] == t:
                 continue  # same timestamp: keep the sample received last
-            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * (k - 1):ROBOT_COLUMNS * k]
             while gj < ng and g_times[gj] <= t:
                 gj += 1
-            task = (g_items[gj - 1] if gj else None) or first_task
+            while hj < nh and h_times[hj] <= t:
+                hj += 1
+            while oj < no and o_times[oj] <= t:
+                oj += 1
+            append((t, k - 1, (g_items[gj - 1] if gj else None) or first_task,
+                    hj if hj and t - h_times[hj - 1] <= staleness else 0,
+                    oj if oj and t - o_times[oj - 1] <= staleness else 0, shape, drive))
+        return rows, k, shape
+
+    def frames_from(self, start: int, cutoff: float, shape: dict[str, Any]) -> tuple[list[dict[str, Any]], int,
+                                                                                      dict[str, Any]]:
+        """The frames of robot samples `start`, ... with t < `cutoff`.
+
+        start: index of the first robot sample; cutoff: producer time the frames stay below; shape: the robot
+        shape in force before `start`. Returns (frames, index of the next sample, shape in force after them),
+        so a caller can build the frames in pieces (provisional deltas) exactly as `frames()` builds them.
+        """
+        rows, k, shape = self.frame_rows(start, cutoff, shape)
+        out: list[dict[str, Any]] = []
+        values = self.robot_samples.values
+        h_items, o_items = self.humans.items, self.objects.items
+        goal_of: Any = None  # the task whose goal dict `goal_base` is
+        goal_base: dict[str, Any] = {}
+        for t, i, task, h, o, r_shape, drive in rows:
+            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * i:ROBOT_COLUMNS * (i + 1)]
             goal: dict[str, Any]
             if task is None:
                 goal = {"type": "go-to", "human": None, "x": x, "y": y, "angle": angle,
@@ -343,18 +364,13 @@ class EpisodeBuilder:
                                  "angle_threshold": task.angle_threshold}
                 goal = goal_base.copy()
             robot = {"x": x, "y": y, "angle": angle, "speed_x": vx, "speed_y": vy, "speed_a": va,
-                     "shape": shape.copy()}
+                     "shape": r_shape.copy()}
             if drive:
                 robot["drive"] = drive
-            while hj < nh and h_times[hj] <= t:
-                hj += 1
-            people = _people(h_items[hj - 1]) if hj and t - h_times[hj - 1] <= staleness else []
-            while oj < no and o_times[oj] <= t:
-                oj += 1
-            held = o_items[oj - 1] if oj and t - o_times[oj - 1] <= staleness else ()
-            objects = [{"id": i, "type": kind, "x": ox, "y": oy, "angle": oa,
+            people = _people(h_items[h - 1]) if h else []
+            objects = [{"id": oid, "type": kind, "x": ox, "y": oy, "angle": oa,
                         "shape": {"type": st, "width": w, "length": ln}}
-                       for i, kind, ox, oy, oa, st, w, ln in held]
+                       for oid, kind, ox, oy, oa, st, w, ln in (o_items[o - 1] if o else ())]
             out.append({"timestamp": t, "robot": robot, "goal": goal, "people": people, "objects": objects})
         return out, k, shape
 

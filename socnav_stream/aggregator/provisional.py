@@ -17,7 +17,6 @@ in the final trajectory, not in the deltas; a changed environment sends the new 
 
 from __future__ import annotations
 
-import bisect
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -106,41 +105,20 @@ class ProvisionalFeed:
     @staticmethod
     def encode_frames(b: EpisodeBuilder, feed: _Feed, cutoff: float) -> tuple[bytes, int]:
         """The JSON array of the frames of robot samples from `feed.pos` with t < cutoff (what `frames` gives,
-        encoded) and their number; advances `feed` like `frames`. The walk is `EpisodeBuilder.frames_from`'s."""
-        series = b.robot_samples
-        times, values, extra = series.times, series.values, series.extra
-        n = len(times)
-        k = feed.pos
-        if k >= n or times[k] >= cutoff:
+        encoded) and their number; advances `feed` like `frames`. The walk is `EpisodeBuilder.frame_rows`."""
+        rows, feed.pos, feed.shape = b.frame_rows(feed.pos, cutoff, feed.shape)
+        if not rows:
             return b"[]", 0
-        shape = feed.shape
-        staleness = b.rules.staleness
-        h_times, h_items = b.humans.times, b.humans.items
-        o_times, o_items = b.objects.times, b.objects.items
-        g_times, g_items = b.tasks.times, b.tasks.items
-        first = times[k]
-        hj, oj, gj = (bisect.bisect_right(h_times, first), bisect.bisect_right(o_times, first),
-                      bisect.bisect_right(g_times, first))
-        nh, no, ng = len(h_times), len(o_times), len(g_times)
-        first_task = b.first_task
+        values = b.robot_samples.values
+        h_items, o_items = b.humans.items, b.objects.items
         goal_of: Any = None
         goal: Any = None
         people_of, people = -1, _EMPTY  # index of the humans sample `people` was made of (held frames share it)
         objects_of, objects = -1, _EMPTY
         out: list[_Frame] = []
         append, frame, robot = out.append, _Frame, _Robot
-        while k < n and times[k] < cutoff:
-            t = times[k]
-            r_shape, drive = extra[k]
-            if r_shape is not None:
-                shape = r_shape
-            k += 1
-            if k < n and times[k] == t:
-                continue  # same timestamp: keep the sample received last
-            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * (k - 1):ROBOT_COLUMNS * k]
-            while gj < ng and g_times[gj] <= t:
-                gj += 1
-            task = (g_items[gj - 1] if gj else None) or first_task
+        for t, i, task, h, o, shape, drive in rows:
+            x, y, angle, vx, vy, va = values[ROBOT_COLUMNS * i:ROBOT_COLUMNS * (i + 1)]
             if task is None:
                 g: Any = _Goal("go-to", None, x, y, angle, 0.0, 0.0)
             else:
@@ -149,25 +127,20 @@ class ProvisionalFeed:
                     goal = _Goal(task.type, task.human, task.x, task.y, task.angle, task.pos_threshold,
                                  task.angle_threshold)
                 g = goal
-            while hj < nh and h_times[hj] <= t:
-                hj += 1
-            if hj and t - h_times[hj - 1] <= staleness:
-                if people_of != hj:
-                    people_of, people = hj, _people(h_items[hj - 1])
+            if h:
+                if people_of != h:
+                    people_of, people = h, _people(h_items[h - 1])
                 p = people
             else:
                 p = _EMPTY
-            while oj < no and o_times[oj] <= t:
-                oj += 1
-            if oj and t - o_times[oj - 1] <= staleness:
-                if objects_of != oj:
-                    objects_of, objects = oj, [_Object(i, kind, ox, oy, oa, _Shape(st, w, ln))
-                                               for i, kind, ox, oy, oa, st, w, ln in o_items[oj - 1]]
-                o = objects
+            if o:
+                if objects_of != o:
+                    objects_of, objects = o, [_Object(oid, kind, ox, oy, oa, _Shape(st, w, ln))
+                                              for oid, kind, ox, oy, oa, st, w, ln in o_items[o - 1]]
+                ob = objects
             else:
-                o = _EMPTY
-            append(frame(t, robot(x, y, angle, vx, vy, va, shape, drive or None), g, p, o))
-        feed.pos, feed.shape = k, shape
+                ob = _EMPTY
+            append(frame(t, robot(x, y, angle, vx, vy, va, shape, drive or None), g, p, ob))
         return _SEQUENCE.encode(out), len(out)
 
 
