@@ -243,6 +243,19 @@ def _age_archive(root, seconds):
         os.utime(path, (NOW - seconds, NOW - seconds))
 
 
+def _first_run(tmp_path, robot_samples):
+    """A run that sees producer instance 01.. and archives one episode with robot seq 0..robot_samples-1."""
+    agg, sink, _ = make(tmp_path)
+    agg.producer_seen(keys.stream(F, R, "env"), b"\x01" * 8, 3)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(robot_samples):
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    put(agg, "episode", {"t": NOW + 0.1 * robot_samples, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink)
+    return ep
+
+
 def _second_run(tmp_path, instance, counter, first_seq):
     """A restarted aggregator (the archive's last episode of the robot older than HISTORY_GUARD) that sees
     the producer `instance` from order counter `counter`, then an episode with robot seq first_seq.. +2."""
@@ -263,14 +276,7 @@ def test_a_robot_s_sequence_numbers_outlive_the_restart_window(tmp_path):
     (`<root>/<fleet>/<robot>/.seq.json`); a run started long after (no recent episode to read them from)
     that sees the same producer instance continues its streams, so what it sent while no aggregator ran
     and its cache no longer holds is reported lost."""
-    agg, sink, _ = make(tmp_path)
-    agg.producer_seen(keys.stream(F, R, "env"), b"\x01" * 8, 3)
-    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
-    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
-    for k in range(5):
-        put(agg, "robot", rs(NOW + 0.1 * k, k))
-    put(agg, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
-    (first,) = closed(sink)
+    first = _first_run(tmp_path, robot_samples=5)
     assert first.lost_samples == 0
     saved = json.loads(Layout(tmp_path).seq_state_path(F, R).read_bytes())
     assert saved["instance"] == "01" * 8 and saved["streams"]["robot"][0] == 4 and saved["streams"]["episode"][0] == 1
@@ -284,13 +290,7 @@ def test_a_restarted_producer_counts_from_zero_and_without_an_instance_nothing_i
     """Another instance than the recorded one restarted since the robot's last close: nothing of it was
     archived, so its streams count from 0 (its seq 0..9 are reported lost, not compared with the old
     instance's numbers). A producer without an order attachment (no instance) gets no inference."""
-    agg, _sink, _ = make(tmp_path)
-    agg.producer_seen(keys.stream(F, R, "env"), b"\x01" * 8, 3)
-    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
-    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
-    for k in range(20):
-        put(agg, "robot", rs(NOW + 0.1 * k, k))
-    put(agg, "episode", {"t": NOW + 5, "action": "end", "reason": "arrived", "seq": 1})
+    _first_run(tmp_path, robot_samples=20)
     _age_archive(tmp_path, 1000)
     keep = tmp_path.parent / f"{tmp_path.name}-copy"
     shutil.copytree(tmp_path, keep)

@@ -272,8 +272,6 @@ class AggregatorService(BusService):
                     if len(instances) > _MAX_INSTANCES:
                         instances.pop(next(iter(instances)))
                     self._safe(self.core.producer_seen, item.key, item.extra[0], item.extra[1], item.rx)
-                elif item.extra[1] == 0:  # the producer's first message: it is seen from its start
-                    self._safe(self.core.producer_started, item.key, item.rx)
                 if item.rx < self._order_rx:
                     item.rx = self._order_rx
                 else:
