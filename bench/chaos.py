@@ -130,7 +130,7 @@ class Cluster:
 
 def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[Any, list[float], float, dict[str, Any]]:
     rng = random.Random(args.seed)
-    with tempfile.TemporaryDirectory(prefix="socnav-chaos-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="socnav-chaos-", dir=args.keep) as tmp:
         c = Cluster(Path(tmp), agg_args)
         session = open_session(mode="client", connect=[c.ep])
         try:
@@ -165,6 +165,10 @@ def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[A
             delays = [c.score_at[k] - t for k, t in ended.items() if k in c.score_at]
             wait_until(lambda: c.counters.get("samples", 0) > 0, 10, message="an aggregator status")
             early = Counter(r for k, r in c.reasons.items() if k[0] == fleet and r != "goal reached")
+            wanted = ("queue_dropped", "order_held", "order_gaps_given_up", "order_gaps_gone", "order_resumed",
+                      "order_overflows", "gap_fetches", "gap_fetched", "lost", "episodes_resumed")
+            print(f"  {scenario}: last aggregator run's counters: "
+                  + ", ".join(f"{n}={c.counters.get(n, 0)}" for n in wanted))
             extra = {"early": sum(early.values()), "reasons": dict(early),
                      **{n: c.counters.get(n, 0) for n in ("link_downs", "outside_episode", "late")}}
         finally:
@@ -176,6 +180,11 @@ def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[A
                    if "ERROR" in ln or "Traceback" in ln]
             for ln in bad[:5]:
                 print(f"  {scenario} aggregator log: {ln}")
+        if args.keep:  # keep the logs and the archive for a closer look
+            kept = Path(args.keep) / f"kept-{scenario.split()[-1]}-{int(time.time())}"
+            os.rename(tmp, kept)
+            os.makedirs(tmp)
+            print(f"  {scenario}: logs and archive kept in {kept}")
     return rep, delays, elapsed, extra
 
 
@@ -189,6 +198,7 @@ def main() -> int:
     parser.add_argument("--only", choices=("kills", "outages"), help="run one scenario")
     parser.add_argument("--aggregator-arg", action="append", default=[], metavar="ARG",
                         help="extra aggregator option (repeatable), e.g. --aggregator-arg=--lost-grace=30")
+    parser.add_argument("--keep", metavar="DIR", help="keep each run's logs and archive under DIR")
     parser.add_argument("--baseline", action="store_true",
                         help="also run the router scenario with --outage-grace 0 (no suspension), side by side")
     args = parser.parse_args()

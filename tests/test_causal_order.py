@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import time
 
 from socnav_stream.bus.advanced import CausalOrder
 from socnav_stream.bus.service import Inbound
@@ -133,7 +134,8 @@ def test_a_producer_s_attachments_carry_its_send_vector(bus_pair):
             wait_until(lambda: len(seen) == 6, timeout=10, message="six messages")
     finally:
         sub.undeclare()
-    vectors = {(k.rsplit("/", 1)[1], o[1]): struct.unpack("<6I", o[2]) for k, o in seen}
+    vectors = {(k.rsplit("/", 1)[1], o[1]): struct.unpack_from("<6I", o[2]) for k, o in seen}
+    assert all(struct.unpack_from("<6I", o[2], 24) == (0,) * 6 for _, o in seen)  # plain publishers: no cache
     assert vectors[("task", 0)] == (0, 0, 0, 0, 0, 0)
     assert vectors[("episode", 1)] == (0, 0, 0, 1, 0, 0)
     assert vectors[("robot", 4)] == (2, 0, 0, 1, 0, 1)
@@ -150,3 +152,148 @@ def test_an_item_the_subscriber_dropped_itself_counts_as_gone_for_its_stream():
     assert order.arrange([end], now=0.1) == []
     assert order.dropped(r1.key, r1.extra, now=0.6) == []
     assert counters(order.give_up_all(now=0.6)) == [2]  # known dropped: not held `vector_hold` for it
+
+
+class CachedSender(Sender):
+    """A producer with caches: its attachments carry each stream's cache depth after the send vector."""
+
+    def __init__(self, instance: bytes = b"c1", depth: int = 100) -> None:
+        super().__init__(instance)
+        self.depth = struct.pack("<6I", *([depth] * len(STREAMS)))
+
+    def send(self, stream: str) -> Inbound:
+        item = super().send(stream)
+        instance, counter, vec = item.extra
+        item.extra = (instance, counter, vec + self.depth)
+        return item
+
+
+def test_a_resumed_producer_waits_for_its_late_history_however_late_the_live_samples_are():
+    """An aggregator restart with a resume point (what the journal had): the live samples arrive first and
+    all streams deliver past the gap, then the history fills it 20 s later (past `hold` and `history_hold`):
+    nothing is given up, everything comes out in send order."""
+    p = CachedSender()
+    sent = [p.send(s) for s in ("task", "episode", "robot", "humans", "robot", "humans", "robot", "episode")]
+    handled = 3  # task, start, robot #0 were journalled by the killed run
+    order = CausalOrder(hold=3.0, settle=2.0, history_hold=6.0, vector_hold=30.0,
+                        resume=lambda src, inst: [1, 0, 0, 1, 0, 1] if src == "socnav/f/r" else None)
+    history, live = sent[:6], sent[6:]
+    assert order.arrange(live, now=0.0) == [] and order.resumed == 1  # robot #2 + end: wait for #3..#5
+    assert order.arrange([], now=19.0) == []
+    out = order.arrange(history, now=20.0)
+    assert counters(out) == [0, 1, 2, 3, 4, 5, 6, 7]  # duplicates pass through, then the missing ones, in order
+    assert counters(out[handled:]) == [3, 4, 5, 6, 7] and order.gaps_given_up == 0
+
+
+def test_a_gap_whose_messages_the_caches_no_longer_hold_is_given_up_at_once():
+    """The producer's caches hold 1 message per stream: the robot messages missing since the resume point
+    were gone from its cache when it was first seen, so the gap is not waited for (the seq check reports
+    it). With 2, robot #9 could still come: it is waited for."""
+    p = CachedSender(depth=1)
+    for _ in range(10):
+        p.send("robot")
+    late = [p.send("robot") for _ in range(2)]
+    order = CausalOrder(hold=3.0, settle=2.0, vector_hold=30.0, resume=lambda src, inst: [3, 0, 0, 0, 0, 0])
+    assert counters(order.arrange(late, now=0.0)) == [10, 11]
+    assert order.gaps_given_up == 1 and order.gaps_gone == 1
+    p = CachedSender(b"c2", depth=2)
+    sent = [p.send("robot") for _ in range(12)]
+    order = CausalOrder(hold=3.0, settle=2.0, vector_hold=30.0, resume=lambda src, inst: [3, 0, 0, 0, 0, 0])
+    assert order.arrange(sent[10:], now=0.0) == [] and order.arrange([], now=10.0) == []
+    assert counters(order.arrange([sent[9]], now=11.0)) == [9, 10, 11] and order.gaps_gone == 1
+
+
+def test_a_cached_gap_that_never_comes_is_given_up_after_vector_hold_and_a_miss_ends_it_sooner():
+    p = CachedSender()
+    first = p.send("robot")
+    p.send("humans")  # recoverable (cached) but never arrives
+    rest = [p.send("robot") for _ in range(2)]
+    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=30.0)
+    assert counters(order.arrange([first], now=0.0)) == [0]
+    assert order.arrange(rest, now=0.1) == []
+    assert order.arrange([], now=10.0) == []  # past `hold`: still cached, still waited for
+    assert counters(order.arrange([], now=30.2)) == [2, 3] and order.gaps_given_up == 1
+    assert ("socnav/f/r/humans", 0, 0) in order.take_fetches()  # asked of the cache meanwhile
+    q = CachedSender(b"c2")
+    first = q.send("robot")
+    q.send("humans")
+    later = q.send("robot")
+    assert counters(order.arrange([first], now=40.0)) == [0]
+    assert order.arrange([later], now=40.1) == []
+    assert order.give_up(later.key, now=41.0) == []  # a miss reported by Zenoh: asked of the cache instead
+    assert order.take_fetches() == [("socnav/f/r/humans", 0, 0)]
+    assert counters(order.fetched("socnav/f/r/humans", 0, 0, set(), now=41.5)) == [2]  # not there: gone
+    assert order.gaps_gone == 1
+
+
+def test_held_items_beyond_the_budget_are_released_with_their_gaps_given_up():
+    p = CachedSender()
+    p.send("robot")  # never arrives: everything after waits
+    held = [p.send("robot") for _ in range(10)]
+    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=30.0, max_held=8,
+                        resume=lambda src, inst: [0] * 6)
+    out = order.arrange(held, now=0.0)
+    assert counters(out) == list(range(1, 11)) and order.overflows == 1 and order.waiting() == 0
+
+
+def test_a_gap_still_open_after_fetch_after_is_asked_of_the_caches_by_sequence_number():
+    """Zenoh's subscriber may drop a publisher's late history: a cached gap still open after `fetch_after`
+    s is handed out (`take_fetches`) as stream key + own index range, at most every `refetch` s."""
+    p = CachedSender()
+    sent = [p.send(s) for s in ("task", "episode", "robot", "humans", "robot", "humans", "robot")]
+    order = CausalOrder(hold=3.0, settle=2.0, vector_hold=30.0, fetch_after=1.0, refetch=5.0,
+                        resume=lambda src, inst: [1, 0, 0, 1, 0, 1])  # task, start, robot #0 handled
+    assert order.arrange([sent[6]], now=0.0) == []  # humans #0, robot #1, humans #1 missing before robot #2
+    assert order.arrange([], now=0.5) == [] and order.take_fetches() == []
+    assert order.arrange([], now=1.2) == []
+    assert order.take_fetches() == [("socnav/f/r/robot", 1, 1), ("socnav/f/r/humans", 0, 1)]
+    assert order.arrange([], now=3.0) == [] and order.take_fetches() == []  # not again before `refetch`
+    assert counters(order.arrange(sent[3:6], now=3.5)) == [3, 4, 5, 6]  # the replies fill it, in order
+
+
+def test_a_producer_s_cache_answers_a_fetch_by_its_stream_indices(bus_pair):
+    """On real Zenoh: `fetch_selector` asks a producer's advanced publisher for cached messages by their
+    per-publisher sequence numbers, which are the stream's own indices in the send vector."""
+    import zenoh
+
+    from socnav_stream.bus.advanced import fetch_selector, read_order
+    from socnav_stream.producer import Producer
+    from socnav_stream.testing import wait_until
+
+    services, robots = bus_pair
+    with Producer(robots, "ff", "rf") as prod:
+        prod.task(4.0, 0.0)
+        for k in range(30):
+            prod.robot(0.01 * k, 0.0, 0.0)
+        got: list[tuple[int, int]] = []
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                order = read_order(reply.ok)
+                got.append((struct.unpack_from("<6I", order[2])[0], order[1]))
+
+        def ask():
+            got.clear()
+            services.get(fetch_selector("socnav/ff/rf/robot", 10, 14), on_reply, target=zenoh.QueryTarget.ALL,
+                         consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY,
+                         timeout=5.0)
+            time.sleep(0.5)
+            return len(got) == 5
+
+        wait_until(ask, timeout=20, message="five cached robot samples")
+    assert sorted(got) == [(i, i + 1) for i in range(10, 15)]  # own index i, robot-wide counter i + 1 (task first)
+
+
+def test_an_item_our_own_queue_dropped_is_fetched_again_not_given_up_when_the_cache_holds_it():
+    """With cache depths, a message this subscriber dropped itself (full queue) is still in the producer's
+    cache: `give_up_all` does not release the items behind it (an `end` would overtake its samples); the
+    gap is asked of the cache like any other."""
+    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=30.0, fetch_after=1.0)
+    p = CachedSender()
+    r0, r1, end = p.send("robot"), p.send("robot"), p.send("episode")
+    assert counters(order.arrange([r0], now=0.0)) == [0]
+    assert order.arrange([end], now=0.1) == []
+    assert order.dropped(r1.key, r1.extra, now=0.2) == []
+    assert order.give_up_all(now=0.2) == [] and order.gaps_given_up == 0
+    assert order.arrange([], now=1.5) == [] and order.take_fetches() == [("socnav/f/r/robot", 1, 1)]
+    assert counters(order.arrange([r1], now=1.8)) == [1, 2]

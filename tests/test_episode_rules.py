@@ -218,7 +218,7 @@ def test_rejections_name_robot_key_field_and_reason(agg):
 
 def test_rate_limit(tmp_path):
     bus = Bus()
-    a = Aggregator(tmp_path, bus, rules=Rules(rate_limit=10))
+    a = Aggregator(tmp_path, bus, rules=Rules(rate_limit=10, rate_burst=1.0))
     send(a, "task", task(), rx=0.0)
     for k in range(30):
         send(a, "robot", robot(k * 0.01), rx=0.001 * k)
@@ -231,7 +231,7 @@ def test_throttled_samples_are_refused_not_lost_and_never_throttle_control(tmp_p
     aggregator's own drop), their sequence numbers are accounted (no gap reported as lost in transit), and
     its start/end still get through."""
     bus = Bus()
-    a = Aggregator(tmp_path, bus, rules=Rules(rate_limit=10, gap_window=0.0))
+    a = Aggregator(tmp_path, bus, rules=Rules(rate_limit=10, rate_burst=1.0, gap_window=0.0))
     send(a, "task", {**task(), "seq": 0}, rx=0.0)
     send(a, "episode", {"t": 0.0, "action": "start", "seq": 1}, rx=0.0)
     for k in range(30):
@@ -284,3 +284,14 @@ def test_hostile_ids_never_reach_the_file_system(agg, tmp_path):
     assert {e.kind for e in agg.bus.errors()} == {"bad-key", "invalid"}
     (ep,) = agg.bus.closed()
     assert ep.episode.startswith("ep-")  # the hostile episode id was replaced
+
+
+def test_the_rate_limit_is_sustained_with_bursts_of_rate_burst_seconds():
+    """A token bucket: a recovered backlog (many samples at one receive time) passes up to `burst` s worth;
+    a sustained flood is held to `limit` per second once the bucket is empty."""
+    from socnav_stream.aggregator.accounting import RateLimiter
+
+    lim = RateLimiter(100.0, burst=30.0)
+    assert all(lim.allow(0.0) for _ in range(3000)) and not lim.allow(0.0)  # 30 s worth at once, not more
+    assert sum(lim.allow(0.001 * (k + 1)) for k in range(1000)) == 100  # then 100 per second
+    assert lim.dropped == 901

@@ -105,3 +105,38 @@ def test_a_burst_over_the_queue_is_archived_or_reported_never_lost_silently(bus_
     dropped = svc.counters["queue_dropped_bulk"]
     assert ann.frames + ann.lost_samples == n + 5  # every sample archived or reported lost
     assert ann.lost_samples == dropped and svc.counters["lost"] == dropped
+
+
+def test_a_gap_fetch_asks_the_producer_s_cache_and_its_replies_come_back_as_samples(bus_pair, tmp_path):
+    """Over real Zenoh: `AggregatorService._fetch_gaps` (what `CausalOrder` asks for when a cached gap stays
+    open) queries the robot stream's advanced publisher by sequence number; the five replies come back
+    through the subscription's routing (duplicates here: already archived, so dropped by the sequence
+    check), and the completed fetch is reported with what it returned."""
+    from socnav_stream.producer import Producer
+
+    agg_session, robot_session = bus_pair
+    svc = AggregatorService(agg_session, tmp_path / "archive", rules=Rules(idle_timeout=60))
+    svc.start()
+    prod = Producer(robot_session, "fg", "r1")
+    try:
+        wait_until(lambda: subscribed(robot_session, keys.stream("fg", "r1", "robot")), 20,
+                   message="the aggregator's subscription seen by the robot's session")
+        prod.task(8.0, 8.0, task_id="t1", t=1000.0)
+        prod.start(t=1000.0)
+        for k in range(30):
+            prod.robot(0.01 * k, 0.0, 0.0, t=1000.0 + 0.1 * k)
+        def frames() -> int:
+            state = svc.core.robots.get(("fg", "r1"))
+            return len(state.episode.builder.robot_samples) if state and state.episode else 0
+
+        wait_until(lambda: frames() == 30, 30, message="30 frames archived")
+        before = svc.counters["duplicates"]
+        svc._fetch_gaps([(keys.stream("fg", "r1", "robot"), 10, 14)])
+        wait_until(lambda: svc.fetched == 5 and svc.counters["duplicates"] == before + 5, 30,
+                   message=lambda: f"5 fetched duplicates (fetched {svc.fetched}, "
+                                   f"duplicates {svc.counters['duplicates'] - before})")
+        assert svc.counters["gap_fetches"] == 1
+        assert frames() == 30
+    finally:
+        prod.close()
+        svc.stop()

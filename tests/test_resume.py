@@ -81,14 +81,18 @@ def test_a_repeated_start_of_the_resumed_episode_continues_it(tmp_path):
 
 
 def test_a_resumed_episode_whose_robot_never_returns_closes_idle_from_the_restart(tmp_path):
+    """Its idle timeout counts from the restart plus `RESUME_GRACE` (the history query may hold back every
+    producer's samples that long)."""
+    from socnav_stream.aggregator.core import RESUME_GRACE
+
     agg, _, _ = open_run(tmp_path)
     agg.suspend()
     b, sink, clock = make(tmp_path, idle_timeout=30.0)
     b.start()
-    clock.advance(20)
+    clock.advance(29 + RESUME_GRACE)
     b.tick()
     assert not closed(sink)
-    clock.advance(20)
+    clock.advance(2)
     b.tick()
     (ep,) = closed(sink)
     assert ep.reason == "idle-timeout" and ep.frames == 5
@@ -326,3 +330,47 @@ def test_holes_already_reported_are_not_reported_twice():
     assert unreported_holes({"robot": {0, 1, 4, 5, 9}}, {"robot": 3}) == {"robot": [(7, 8)]}
     assert unreported_holes({"robot": {0, 1, 4, 5, 9}}, {"robot": 2}) == {"robot": [(6, 8)]}
     assert unreported_holes({"robot": {0, 1, 4}, "humans": {3}}, {}) == {"robot": [(2, 3)]}
+
+
+def test_the_resume_point_of_a_producer_is_what_the_journal_or_the_sequence_record_holds(tmp_path):
+    """`Aggregator.resume_point` (what `CausalOrder` continues a producer from after a restart): per stream
+    in `wire.keys.STREAMS` order, the messages of the same instance already handled: from the resumed
+    journal (it names the instance), else from `.seq.json`; another instance, or none known: None."""
+    agg, _sink, _ = make(tmp_path)
+    agg.producer_seen(keys.stream(F, R, "env"), b"\x07" * 8, 0)
+    put(agg, "env", {"t": NOW, "walls": [[0, 1, 2, 1]], "seq": 0})
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in range(4):
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    agg.suspend()
+    b, _sink2, _ = make(tmp_path)
+    b.start()
+    src = f"socnav/{F}/{R}"
+    assert keys.STREAMS == ("robot", "humans", "objects", "task", "env", "episode")
+    assert b.resume_point(src, b"\x07" * 8) == [4, 0, 0, 1, 1, 1]
+    assert b.resume_point(src, b"\x08" * 8) is None and b.resume_point(f"socnav/{F}/other", b"\x07" * 8) is None
+    first = _first_run(tmp_path / "closed", robot_samples=5)  # closed: only `.seq.json` tells
+    assert first.lost_samples == 0
+    c, _sink3, _ = make(tmp_path / "closed")
+    assert c.resume_point(src, b"\x01" * 8) == [5, 0, 0, 1, 0, 2]
+    assert c.resume_point(src, b"\x02" * 8) is None
+
+
+def test_an_empty_journal_left_by_a_kill_during_its_claim_is_removed_and_its_id_reused(tmp_path):
+    """A kill between claiming an episode (its empty `.active` file) and writing its header leaves a
+    0-byte journal: it holds nothing, so the next start removes it, and the episode (replayed from the
+    producer's cache) is archived under its own id, not `<id>-2`."""
+    ref = Layout(tmp_path).claim(F, R, "run-7", NOW)
+    active = Layout(tmp_path).active_path(ref)
+    assert active.exists() and active.stat().st_size == 0
+    b, sink, _ = make(tmp_path)
+    assert b.start() == [] and not active.exists()
+    assert not sink.decoded(ErrorRecord, keys.SERVICE_ERRORS)
+    put(b, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(b, "episode", {"t": NOW, "action": "start", "episode": "run-7", "seq": 0})
+    for k in range(3):
+        put(b, "robot", rs(NOW + 0.1 * k, k))
+    put(b, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
+    (ep,) = closed(sink)
+    assert ep.episode == "run-7" and ep.frames == 3

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import json
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -44,20 +44,26 @@ def parse_lost(data: bytes) -> tuple[str, int] | None:
 
 @dataclass
 class RateLimiter:
-    """Sliding one-second window: `allow(rx)` is False once more than `limit` samples arrived within 1 s."""
+    """A token bucket: `limit` samples per second sustained, bursts of up to `burst` seconds' worth (a
+    producer's recovered backlog, up to its cache window, arrives at once). O(1) memory per robot.
+
+    `allow(rx)` is False once the bucket is empty (then the sample is not counted)."""
 
     limit: float
-    window: deque[float] = field(default_factory=deque)
+    burst: float = 1.0
+    tokens: float = -1.0  # full on the first sample
+    last: float = float("-inf")
     dropped: int = 0
 
     def allow(self, rx: float) -> bool:
         """Count a sample received at `rx` (monotonic s); False if it exceeds the limit (then not counted)."""
-        w = self.window
-        while w and rx - w[0] > 1.0:
-            w.popleft()
-        if len(w) < self.limit:
-            w.append(rx)
+        cap = self.limit * self.burst
+        tokens = cap if self.tokens < 0 else min(cap, self.tokens + max(0.0, rx - self.last) * self.limit)
+        self.last = rx
+        if tokens >= 1.0:
+            self.tokens = tokens - 1.0
             return True
+        self.tokens = tokens
         self.dropped += 1
         return False
 

@@ -49,6 +49,9 @@ class Rules:
     reported as lost in transit)."""
     control_rate_limit: float = 100.0
     """Task, episode and env messages per second per robot (own limiter: samples never throttle them)."""
+    rate_burst: float = 30.0
+    """Both limits are sustained rates: a robot may send up to this many seconds' worth at once (what its
+    cache recovers after an outage or a restart arrives as one burst; default the 30 s cache window)."""
     lost_grace: float = 5.0
     """Close with `robot-lost` this long after the robot's liveliness token disappears, unless it comes
     back or samples resume first (a router restart drops every token for a moment)."""

@@ -72,6 +72,10 @@ COUNTERS = ("samples", "rejected", "late", "outside_episode", "lost", "episodes_
 HISTORY_GUARD = 120.0
 """For this many s after start, samples of robots without an open episode that are not newer than their
 last archived frame are dropped as duplicates (the producers' caches replay up to 30 s of history)."""
+RESUME_GRACE = 10.0
+"""Seconds after a restart (episodes resumed, or closed within HISTORY_GUARD) before idle timeouts count:
+the subscription's history query (Zenoh's query timeout, 10 s) may hold back every producer's samples
+until it completes, and recovered backlogs replay."""
 SWEEP_INTERVAL = 0.2
 """Seconds (processing position) between sweeps over all robots: timeouts, gaps, eviction, re-announcing."""
 _CLOSED_INDEX = 100_000
@@ -235,7 +239,7 @@ class Aggregator:
             allowed = state.rate.allow(rx)
         else:  # control streams have their own limiter: a flood of samples never throttles a start or an end
             if state.control_rate is None:
-                state.control_rate = RateLimiter(self.rules.control_rate_limit)
+                state.control_rate = RateLimiter(self.rules.control_rate_limit, self.rules.rate_burst)
             allowed = state.control_rate.allow(rx)
         try:
             msg = decode_stream(stream, payload, self.rules.max_message_bytes)
@@ -327,7 +331,7 @@ class Aggregator:
                 self.reject(fleet, robot, key, "budget", f"{len(self.robots)} robots tracked (max_robots "
                             f"{self.rules.max_robots}, every one with an open episode); sample refused", "key")
                 return None
-        state = self.robots[(fleet, robot)] = RobotState(fleet, robot, RateLimiter(self.rules.rate_limit), last_rx=rx)
+        state = self.robots[(fleet, robot)] = RobotState(fleet, robot, self._limiter(), last_rx=rx)
         return state
 
     def _evict(self, now: float, need: int = 0) -> None:
@@ -457,7 +461,8 @@ class Aggregator:
         """Open a new episode for `state` (archiving its latched env/task and recent humans/objects)."""
         opened_at = self.clock.time()
         ref = self.layout.claim(state.fleet, state.robot, episode or self._new_id(), opened_at)
-        writer = EpisodeWriter(self.layout, ref, meta={"aggregator": self.source, "producer_episode": episode or ""},
+        writer = EpisodeWriter(self.layout, ref, meta={"aggregator": self.source, "producer_episode": episode or "",
+                                                     "producer_instance": state.instance or ""},
                                flush_interval=self.rules.flush_interval, opened_at=opened_at,
                                rejected_budget=self.rules.max_rejected_bytes)
         builder = EpisodeBuilder(state.fleet, state.robot, ref.episode, self.rules)
@@ -641,6 +646,34 @@ class Aggregator:
         elif counter == 0 and not self.layout.has_robot(fleet, robot):
             state.from_start = True
 
+    def _limiter(self) -> RateLimiter:
+        """A robot's sample rate limiter (`Rules.rate_limit`, bursts of `Rules.rate_burst` s)."""
+        return RateLimiter(self.rules.rate_limit, self.rules.rate_burst)
+
+    def resume_point(self, source: str, instance: bytes) -> list[int] | None:
+        """Per stream (`wire.keys.STREAMS` order), how many messages of producer `instance` of `source`
+        (``socnav/<fleet>/<robot>``) this archive has handled already, when it knows (an episode resumed
+        from its journal, or the robot's sequence record, of the same instance); None otherwise.
+
+        `bus.advanced.CausalOrder` then continues the producer at that point instead of settling it, so
+        its live messages wait for the missing ones (the caches' history) however late those arrive. A
+        producer's sequence numbers are its streams' message indices (`Producer` numbers every message)."""
+        parts = source.split("/")
+        if len(parts) != 3:
+            return None
+        inst = instance.hex()
+        state = self.robots.get((parts[1], parts[2]))
+        if state is not None and state.seq and state.instance is not None:
+            if state.instance != inst:
+                return None
+            seqs = {s: t.last for s, t in state.seq.items()}
+        else:
+            saved = self._load_seq(parts[1], parts[2])
+            if saved is None or saved["instance"] != inst:
+                return None
+            seqs = {s: last for s, (last, _t) in saved["streams"].items()}
+        return [(last + 1) if (last := seqs.get(s)) is not None else 0 for s in keys.STREAMS]
+
     def _load_seq(self, fleet: str, robot: str) -> dict[str, Any] | None:
         """The robot's recorded sequence state (`_save_seq`), or None (none, unreadable or malformed)."""
         try:
@@ -769,7 +802,7 @@ class Aggregator:
             key = (rebuilt.ref.fleet, rebuilt.ref.robot)
             state = self.robots.get(key)
             if state is None:
-                state = self.robots[key] = RobotState(key[0], key[1], RateLimiter(self.rules.rate_limit),
+                state = self.robots[key] = RobotState(key[0], key[1], self._limiter(),
                                                       last_rx=self.clock.monotonic())
             if state.episode is not None:  # two .active files of one robot: the older one is finished
                 self.machine.close(state, "superseded")
@@ -780,6 +813,7 @@ class Aggregator:
             ep.flags.append("resumed")
             state.episode = ep
             state.env, state.task = rebuilt.env, rebuilt.task
+            state.instance = rebuilt.instance or state.instance
             now = self.clock.monotonic()
             for stream, last in rebuilt.last_seq.items():  # with the gaps the previous run had not reported
                 state.seq[stream] = StreamSeq.resumed(last, rebuilt.last_t.get(stream, float("-inf")),
@@ -798,12 +832,14 @@ class Aggregator:
             self._archived_until[key] = end.t_end
             state = self.robots.get(key)
             if state is None:
-                state = self.robots[key] = RobotState(key[0], key[1], RateLimiter(self.rules.rate_limit),
+                state = self.robots[key] = RobotState(key[0], key[1], self._limiter(),
                                                       last_rx=now)
             for stream, last in end.last_seq.items():  # replayed history is then a duplicate by its seq
                 if stream not in state.seq:
                     state.seq[stream] = StreamSeq(last=last, last_t=end.last_t.get(stream, float("-inf")))
         self._guard_until = now + HISTORY_GUARD
+        if resumed or self._archived_until:  # a restart (not a first start): recovered backlogs replay
+            self.machine.quiet_until = now + RESUME_GRACE
         for ref in recovery.unscored(self.layout, self.scores):
             if fleets is not None and ref.fleet not in fleets:
                 continue

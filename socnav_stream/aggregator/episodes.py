@@ -115,6 +115,7 @@ class EpisodeMachine:
         self.host = host
         self.rules = host.rules
         self.link_down_at: float | None = None  # when this aggregator lost its last transport (see `expire`)
+        self.quiet_until = float("-inf")  # idle timeouts count from here at the earliest (`Aggregator.start`)
 
     # ------------------------------------------------------------------ samples
 
@@ -297,7 +298,7 @@ class EpisodeMachine:
             ep = state.episode
             if ep is None:
                 continue
-            last = ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx
+            last = max(ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx, self.quiet_until)
             if state.lost_at is not None and now - state.lost_at >= self.rules.lost_grace:
                 state.lost_at = None
                 self.close(state, "robot-lost")

@@ -44,6 +44,7 @@ from socnav_stream.wire.messages import STREAM_MODELS, ArchivePaths, EpisodeClos
 
 log = logging.getLogger("socnav.aggregator")
 _BASE_META = ("fleet", "robot", "episode", "day", "opened_at")
+_EMPTY_JOURNAL = 16  # bytes: shorter than an MCAP magic and header, so no record was ever written
 
 
 @dataclass
@@ -65,6 +66,7 @@ class Rebuilt:
     truncated: bool = False
     lost_streams: dict[str, int] = field(default_factory=dict)  # loss reports journalled so far
     holes: dict[str, list[tuple[int, int]]] = field(default_factory=dict)  # unreported seq gaps (first, last)
+    instance: str | None = None  # the producer instance (hex) that sent the episode, if the journal names it
 
 
 def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str, str], None] | None = None,
@@ -81,6 +83,10 @@ def resume_all(layout: Layout, rules: Rules, source: str, report: Callable[[str,
         if ref is None or (fleets is not None and ref.fleet not in fleets):
             continue
         try:
+            if active.stat().st_size < _EMPTY_JOURNAL:  # claimed, then killed before its header was written
+                active.unlink()  # holds nothing; left in place it would make the episode's id `<id>-2`
+                log.warning("removed %s: an empty journal (the aggregator was killed as it opened it)", active)
+                continue
             if layout.trajectory_path(ref).is_file():  # a committed close (phase A done): finish, never resume
                 finish_committed(layout, active, rules)
                 continue
@@ -114,7 +120,8 @@ def resume_one(layout: Layout, active: Path, rules: Rules, source: str) -> Rebui
     os.replace(active, recovering)
     writer = EpisodeWriter(layout, ref, meta=meta, flush_interval=rules.flush_interval, opened_at=opened_at,
                            rejected_budget=rules.max_rejected_bytes)
-    out = Rebuilt(ref, EpisodeBuilder(ref.fleet, ref.robot, ref.episode, rules), writer, truncated=read.truncated)
+    out = Rebuilt(ref, EpisodeBuilder(ref.fleet, ref.robot, ref.episode, rules), writer, truncated=read.truncated,
+                  instance=str(info.get("producer_instance") or "") or None)
     b = out.builder
     seqs: dict[str, set[int]] = {}
     for s in read.samples:

@@ -30,9 +30,10 @@ from typing import Any
 
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
-from socnav_stream.bus.advanced import CausalOrder
+from socnav_stream.bus.advanced import CausalOrder, fetch_cached, is_zenoh_session, read_order
 from socnav_stream.bus.service import BusService, Inbound, Request
 from socnav_stream.catalogue.sink import CatalogueSink
+from socnav_stream.errors import BusError
 from socnav_stream.wire import keys
 from socnav_stream.wire.messages import EpisodeClosed, ServiceStatus
 
@@ -40,6 +41,7 @@ log = logging.getLogger("socnav.aggregator")
 BULK = frozenset(("robot", "humans", "objects"))
 PRIORITY = frozenset(("task", "env", "episode"))
 _KNOWN = 50_000
+STREAM_INDEX = {name: i for i, name in enumerate(keys.STREAMS)}  # send-vector positions
 _MAX_INSTANCES = 100_000  # producer instances remembered (as many sources as `CausalOrder` keeps)
 
 
@@ -143,8 +145,10 @@ class AggregatorService(BusService):
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
         # each robot's messages in the order it sent them, across its streams; a gap that a producer's send
         # vector says is still coming is waited for as long as the caches can still deliver it
-        self._order = CausalOrder(vector_hold=self.core.rules.outage_grace)
+        self._order = CausalOrder(vector_hold=self.core.rules.outage_grace, resume=self._resume_point)
         self._order_rx = float("-inf")
+        self._route: Callable[[Any], None] | None = None
+        self.fetched = 0  # samples received from the caches for gaps (`_fetch_gaps`)
         self._instances: dict[str, bytes] = {}  # producer key → its instance last passed to `producer_seen`
         self._drops_seen = 0  # bulk-queue drops already answered by giving up the gaps they leave
         self._transports = -1  # transports open (from `watch_link`; -1: not known yet)
@@ -162,6 +166,7 @@ class AggregatorService(BusService):
         route = self.routing_callback({**dict.fromkeys(BULK, ("sample", False, True)),
                                        **dict.fromkeys(PRIORITY, ("control", True, True)),
                                        "score": ("score", True, False)})
+        self._route = route  # also takes the samples fetched from the producers' caches (`_fetch_gaps`)
 
         for kx in self.key_exprs:
             fleet = _fleet_of(kx)
@@ -244,6 +249,14 @@ class AggregatorService(BusService):
 
     # ------------------------------------------------------------------ processing thread
 
+    def _resume_point(self, source: str, instance: bytes) -> list[int] | None:
+        """`Aggregator.resume_point` for `CausalOrder` (a failure only means the producer is settled)."""
+        try:
+            return self.core.resume_point(source, instance)
+        except Exception:
+            self._internal_error(self.core.resume_point)
+            return None
+
     def _arrange(self, batch: Sequence[Inbound]) -> list[Inbound]:
         """The batch (plus held items now due) in each robot's send order (`bus.advanced.CausalOrder`); a
         reported miss releases what waits behind that robot's gap, and so does a drop by this service's own
@@ -252,10 +265,15 @@ class AggregatorService(BusService):
         Receive times are made non-decreasing along that order, so the control hold below keeps it."""
         now = time.monotonic()
         ready: list[Inbound] = []
+        fetched = False
         for item in batch:
             if item.kind == "miss":
                 ready += self._order.give_up(item.key, now)
-        ready += self._order.arrange(list(batch), now)
+            elif item.kind == "fetched":  # a gap fetch from the caches completed (`_fetch_gaps`)
+                first, last, got = item.extra
+                ready += self._order.fetched(item.key, first, last, got, now)
+                fetched = True
+        ready += self._order.arrange([i for i in batch if i.kind != "fetched"] if fetched else list(batch), now)
         # counted before any later item was queued: seen by now
         dropped = self.queue_dropped("bulk") + self.queue_dropped("priority")
         if dropped != self._drops_seen:
@@ -263,6 +281,8 @@ class AggregatorService(BusService):
             for key, order in self.take_dropped_orders():  # exactly what will never come (send vectors)
                 ready += self._order.dropped(key, order, now)
             ready += self._order.give_up_all(now)
+        if self._order._fetches:
+            self._fetch_gaps(self._order.take_fetches())
         instances = self._instances
         for item in ready:
             if isinstance(item.extra, tuple):
@@ -277,6 +297,45 @@ class AggregatorService(BusService):
                 else:
                     self._order_rx = item.rx
         return ready
+
+    def _fetch_gaps(self, gaps: list[tuple[str, int, int]]) -> None:
+        """Ask the producers' caches for the messages `CausalOrder` still waits for (stream key, first, last
+        index): the replies come back through the subscription's own routing callback, as samples.
+
+        Zenoh's advanced subscriber recovers gaps itself, but drops a publisher's history that arrives after
+        that publisher's first live sample (seen with 20 producers after a restart); the cache still holds
+        it, so it is asked for by sequence number, the way the subscriber's own recovery does."""
+        route = self._route
+        if route is None or not is_zenoh_session(self.session):
+            return
+        # the replies land in the bulk queue: ask for at most half its free room per round (the rest is
+        # asked for again `CausalOrder.refetch` s later), so a fetch never overflows it
+        budget = max(0, self.queue_capacity("bulk") - self.queue_depth("bulk")) // 2
+        for key, first, last in gaps:
+            if budget <= 0:
+                self.counters["gap_fetch_deferred"] = self.counters.get("gap_fetch_deferred", 0) + 1
+                continue
+            last = min(last, first + budget - 1)
+            budget -= last - first + 1
+            got: set[int] = set()
+            idx = STREAM_INDEX.get(key[key.rfind("/") + 1:], 0)
+
+            def on_sample(sample: Any, got: set[int] = got, idx: int = idx) -> None:  # Zenoh thread: enqueue only
+                order = read_order(sample)
+                if order is not None and len(order) == 3 and len(order[2]) >= 4 * idx + 4:
+                    got.add(int.from_bytes(order[2][4 * idx:4 * idx + 4], "little"))
+                self.fetched += 1
+                route(sample)
+
+            def on_done(key: str = key, first: int = first, last: int = last, got: set[int] = got) -> None:
+                # after its replies, on the same queue: what the cache did not return is gone
+                self.post("fetched", key=key, extra=(first, last, frozenset(got)), queue="bulk")
+
+            try:
+                fetch_cached(self.session, key, first, last, on_sample, on_done)
+                self.counters["gap_fetches"] = self.counters.get("gap_fetches", 0) + 1
+            except BusError:  # a closed session: the gap is given up by its time limit
+                self.counters["gap_fetch_failed"] = self.counters.get("gap_fetch_failed", 0) + 1
 
     def handle_batch(self, batch: Sequence[Inbound]) -> None:
         """Apply a batch: producers' messages in their send order (`_arrange`); control messages without an
@@ -418,6 +477,13 @@ class AggregatorService(BusService):
         counters["queue_depth_priority"] = self.queue_depth("priority")
         counters["link_transports"] = self._transports
         counters["link_down"] = int(self.core.machine.link_down_at is not None)
+        order = self._order  # the send-order restoration: held items, gaps given up, fetched from caches
+        counters["order_held"] = order.waiting()
+        counters["order_gaps_given_up"] = order.gaps_given_up
+        counters["order_gaps_gone"] = order.gaps_gone
+        counters["order_resumed"] = order.resumed
+        counters["order_overflows"] = order.overflows
+        counters["gap_fetched"] = self.fetched
         return ServiceStatus(role="aggregator", id=self.ident, t=time.time(), queue_depth=self.queue_depth(),
                              queue_capacity=self.queue_capacity(), open_episodes=self.core.open_episodes(),
                              counters=counters, lag_s=lag, keys=self.status_keys)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import struct
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -190,23 +190,61 @@ def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], N
 
 # ----------------------------------------------------------------------------- causal order across streams
 
-def order_attachment(instance: bytes, counter: int, sent: Sequence[int] | None = None) -> bytes:
+def order_attachment(instance: bytes, counter: int, sent: Sequence[int] | None = None,
+                     depth: bytes = b"") -> bytes:
     """The attachment a producer puts on every message: its instance id (8 bytes), robot-wide counter and,
-    optionally, how many messages of each of its streams it had sent before this one (its send vector).
+    optionally, how many messages of each of its streams it had sent before this one (its send vector) and
+    how many messages each stream's cache holds.
 
     instance: 8 random bytes chosen when the producer starts (a restarted robot is a new instance).
     counter: position of the message among *all* the producer's streams (0, 1, 2, ...).
     sent: messages sent before this one per stream, in `wire.keys.STREAMS` order (so this message's own
         index in its stream is ``sent[its stream]``); lets a subscriber tell a gap that Zenoh will still
         fill (a stream that has not delivered up to there) from one that is gone (`CausalOrder`).
+    depth: `pack_depths` of each stream's cache depth (only with `sent`): with the send vector it says
+        which messages the producer's caches still hold, so a gap is waited for exactly while its messages
+        can still be recovered.
     """
     head = instance + counter.to_bytes(8, "little")
-    return head if sent is None else head + struct.pack(f"<{len(sent)}I", *sent)
+    return head if sent is None else head + struct.pack(f"<{len(sent)}I", *sent) + depth
+
+
+def pack_depths(depths: Sequence[int]) -> bytes:
+    """Each stream's cache depth (messages; 0: no cache), in `wire.keys.STREAMS` order, for `order_attachment`."""
+    return struct.pack(f"<{len(depths)}I", *depths)
+
+
+def fetch_selector(key: str, first: int, last: int) -> str:
+    """The selector that asks the advanced publisher of stream `key` for its cached messages `first`..`last`
+    (its per-publisher sequence numbers, which are the stream's own indices: inclusive)."""
+    return f"{key}{ADV_MARK}pub/**?_sn={first}..{last}"
+
+
+def fetch_cached(session: Any, key: str, first: int, last: int, on_sample: Callable[[Any], None],
+                 on_done: Callable[[], None], timeout: float = 10.0) -> None:
+    """Ask the advanced publisher of stream `key` for its cached messages `first`..`last` (`fetch_selector`).
+
+    session: an open `zenoh.Session`. on_sample: called (on a Zenoh thread: enqueue only) with each cached
+    sample returned; on_done: called once the query is over (all replies in, or `timeout` s). Returns at once.
+    Raises BusError when the query cannot be sent (e.g. a closed session)."""
+    import zenoh
+
+    def on_reply(reply: Any) -> None:
+        sample = reply.ok
+        if sample is not None:
+            on_sample(sample)
+
+    try:
+        session.get(fetch_selector(key, first, last), zenoh.handlers.Callback(on_reply, on_done),
+                    target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                    accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=timeout)
+    except Exception as exc:
+        raise BusError(f"cannot fetch {key} {first}..{last} from its cache: {exc}") from None
 
 
 def read_order(sample: Any) -> tuple[bytes, int] | tuple[bytes, int, bytes] | None:
-    """(instance, counter) or (instance, counter, packed send vector) from a sample's order attachment, or
-    None (not from a `Producer`)."""
+    """(instance, counter) or (instance, counter, packed send vector [+ cache depths]) from a sample's order
+    attachment, or None (not from a `Producer`)."""
     att = sample.attachment
     if att is None:
         return None
@@ -226,6 +264,10 @@ class _Source:
     since: float = 0.0  # when settling began
     settled: float = float("-inf")  # when a miss was reported (`give_up`): what arrived before waits for no gap
     known: list[int] | None = None  # per stream: newest own index received (or dropped by us) + 1
+    last: Any = None  # the last item released in order (its send vector says what was delivered before `next`)
+    done: list[int] | None = None  # per stream: messages before `next` (when `last` is None: a seed, a give-up)
+    floor: list[int] | None = None  # per stream: indices below are no longer in the producer's cache
+    fetched: float = float("-inf")  # when its missing messages were last asked of the caches (`take_fetches`)
 
 
 class CausalOrder:
@@ -234,40 +276,64 @@ class CausalOrder:
     Each stream is its own publisher: after a router outage or an aggregator restart, Zenoh recovers each
     one from its cache independently, so an `end` may arrive before the episode's last robot samples, or
     the next episode's samples before it. Items carry the producer's robot-wide counter (`order_attachment`,
-    `extra=(instance, counter[, send vector])`); `arrange` releases each producer's items in counter order,
-    holding items behind a gap until it is filled (recovery), a miss is reported for the producer
-    (`give_up`), or a time limit passes. Items without a counter pass straight
-    through; an older counter (a duplicate from a history replay) passes through (the sequence check drops it).
+    `extra=(instance, counter[, send vector [+ cache depths]])`); `arrange` releases each producer's items
+    in counter order, holding items behind a gap until it is filled (recovery), a miss is reported for the
+    producer (`give_up`), or a time limit passes. Items without a counter pass straight through; an older
+    counter (a duplicate from a history replay) passes through (the sequence check drops it).
 
-    * A gap is waited for up to `hold` s (up to `history_hold` s among the items of a new or restarted
-      producer's first `settle` s, which are buffered: Zenoh delivers a publisher's history when the
-      subscriber's history query completes, seconds on a busy machine), or until a miss is reported.
-    * **With a send vector** (producers of this package), the head item's vector says how many messages
-      of each stream preceded it: while one stream has not delivered that far (its history or recovery is
-      late), what preceded is certainly still missing and is waited for up to `vector_hold` s instead.
-      (Once every stream has delivered that far the gap may still be filling, because Zenoh does not
-      always deliver a late-joined publisher's history before its live samples: the time limits apply.)
+    * **Exact waits** (producers of this package: send vector and cache depths). What was released says,
+      per stream, which messages came before the gap; the head item's vector says which preceded it; the
+      depths and the producer's first message seen say which of the missing ones its caches can still
+      hold. A gap is waited for up to `vector_hold` s while one of its messages can still be recovered, and
+      given up at once when none can (the sequence accounting reports them lost). Delivery order of
+      history and live samples does not matter. A gap still open after `fetch_after` s is also asked of
+      the caches directly (`take_fetches`: stream key and sequence range, every `refetch` s), because
+      Zenoh's advanced subscriber silently drops a publisher's history that arrives after its first live
+      sample (seen with 20 producers after a restart).
+    * **Resuming**: `resume(producer key, instance)` may give, per stream, how many of the instance's
+      messages were handled before this run (the aggregator's journal or sequence record): the producer is
+      then not settled but continued, and its live messages wait for the missing ones (its cache's history).
+    * Without cache depths: a gap is waited for up to `hold` s (up to `history_hold` s among the items of a
+      new or restarted producer's first `settle` s, which are buffered: Zenoh delivers a publisher's
+      history when the subscriber's history query completes, seconds on a busy machine), or up to
+      `vector_hold` s while one stream has not delivered as far as the head item's send vector.
 
     hold: longest wait for a gap (s). settle: buffering of a new producer (s). history_hold: longest wait
-    for a gap among a new producer's first items (s). vector_hold: longest wait for a gap that a send vector
-    says is still coming (s; default the producers' 30 s cache: what is not recovered by then is not).
+    for a gap among a new producer's first items (s). vector_hold: longest wait for a gap whose messages are
+    still coming or cached (s; default the producers' 30 s cache: what is not recovered by then is not).
     source_of: the producer key of an item (default: its key without the last chunk, i.e.
-    ``socnav/<fleet>/<robot>``). streams: stream names in send-vector order.
+    ``socnav/<fleet>/<robot>``). streams: stream names in send-vector order. resume: see above (called on
+    the caller's thread; None: every producer is settled). max_held: most items held across producers
+    (memory budget); beyond it the producers holding most give up their gaps. fetch_after, refetch: see
+    above (s).
     """
 
     def __init__(self, hold: float = 3.0, settle: float = 2.0, max_sources: int = 100_000,
                  source_of: Callable[[str], str] | None = None, history_hold: float = 6.0,
-                 vector_hold: float = 30.0, streams: Sequence[str] = STREAMS) -> None:
+                 vector_hold: float = 30.0, streams: Sequence[str] = STREAMS,
+                 resume: Callable[[str, bytes], Sequence[int] | None] | None = None,
+                 max_held: int = 300_000, fetch_after: float = 1.0, refetch: float = 5.0) -> None:
         self.hold = hold
         self.settle = settle
         self.history_hold = max(history_hold, hold)
         self.vector_hold = vector_hold
         self.max_sources = max_sources
+        self.max_held = max_held
         self.source_of = source_of or (lambda key: key.rsplit("/", 1)[0])
+        self.resume = resume
+        self.fetch_after = fetch_after
+        self.refetch = refetch
+        self._fetches: list[tuple[str, int, int]] = []
+        self._names = tuple(streams)
+        self._streams = len(streams)
+        self._unpack = struct.Struct(f"<{len(streams)}I").unpack_from
         self._stream_index = {name: i for i, name in enumerate(streams)}
         self._sources: dict[str, _Source] = {}
         self.held = 0
         self.gaps_given_up = 0
+        self.gaps_gone = 0  # of those: given up at once, their messages no longer cached
+        self.resumed = 0
+        self.overflows = 0
 
     def arrange(self, items: list[Any], now: float) -> list[Any]:
         """`items` (with `.key`, `.extra`) plus whatever became due, in release order."""
@@ -282,8 +348,8 @@ class CausalOrder:
             key = item.key
             src = self.source_of(key)
             st = self._sources.get(src)
-            if st is None or st.instance != instance:  # new or restarted producer: settle first
-                st = self._sources[src] = _Source(instance, None, {}, now)
+            if st is None or st.instance != instance:  # new or restarted producer: settle (or resume) first
+                st = self._sources[src] = self._new_source(src, instance, key, order, now)
                 if len(self._sources) > self.max_sources:
                     self._flush(next(iter(self._sources)), out)
             assert st.buf is not None
@@ -294,6 +360,7 @@ class CausalOrder:
                 continue
             if counter == st.next and not st.buf:  # the next one with nothing held: released at once
                 st.next = counter + 1
+                st.last = item
                 out.append(item)
                 continue
             if counter not in st.buf:
@@ -306,25 +373,76 @@ class CausalOrder:
             for src, st in list(self._sources.items()):
                 if st.buf and src not in touched:
                     self._release(src, now, out)
+            if self.held > self.max_held:
+                self._overflow(now, out)
         return out
 
+    def _new_source(self, src: str, instance: bytes, key: str, order: tuple[Any, ...], now: float) -> _Source:
+        st = _Source(instance, None, {}, now)
+        vec = order[2] if len(order) == 3 else b""
+        n = self._streams
+        if len(vec) >= 8 * n:  # cache depths: what the caches held when this producer was first seen
+            sent = list(self._unpack(vec))
+            depth = self._unpack(vec, 4 * n)
+            own = self._stream_index.get(key[key.rfind("/") + 1:])
+            if own is not None:
+                sent[own] += 1
+            st.floor = [s - d for s, d in zip(sent, depth, strict=True)]
+        if self.resume is not None:
+            seed = self.resume(src, instance)
+            if seed is not None and len(seed) == n:
+                st.done = [max(0, int(v)) for v in seed]
+                st.next = sum(st.done)  # a producer's counter is the sum of its send vector
+                self.resumed += 1
+        return st
+
     def give_up(self, key: str, now: float) -> list[Any]:
-        """A miss was reported for the producer of `key`: release what waits behind its gaps now."""
+        """A miss was reported for the producer of `key`: release what waits behind its gaps now, unless
+        the producer's caches can still hold what is missing (send vector and depths): then the gap is
+        asked of them at once (`take_fetches`), and `fetched` says what is really gone."""
         out: list[Any] = []
-        st = self._sources.get(self.source_of(key))
+        src = self.source_of(key)
+        st = self._sources.get(src)
         if st is not None and st.buf:
+            head = min(st.buf)
+            item = st.buf[head][0]
+            if st.next is not None and head != st.next and self._cached(st, item):
+                self._want(src, st, item, now)
+                return out
             st.settled = now  # everything held now waits for no gap any more
-            self._release(self.source_of(key), now, out)
+            self._release(src, now, out)
+        return out
+
+    def fetched(self, key: str, first: int, last: int, got: Collection[int], now: float) -> list[Any]:
+        """A fetch of stream `key`'s messages `first`..`last` from the caches completed with `got` (own
+        indices): what it did not return before the first one returned is gone from the cache (the
+        sequence accounting reports it); returns what that releases."""
+        out: list[Any] = []
+        src = self.source_of(key)
+        st = self._sources.get(src)
+        idx = self._stream_index.get(key[key.rfind("/") + 1:])
+        if st is None or st.floor is None or idx is None:
+            return out
+        gone_below = min(got) if got else last + 1
+        if gone_below > st.floor[idx]:
+            st.floor[idx] = gone_below
+        if st.buf:
+            self._release(src, now, out)
         return out
 
     def give_up_all(self, now: float) -> list[Any]:
         """Release what waits behind every producer's gaps now (the subscriber knows they will not be filled,
-        e.g. it dropped samples itself on a full queue); producers still settling keep settling. Call
-        `dropped` first for the dropped items with send vectors, so what follows them waits for no more."""
+        e.g. it dropped samples itself on a full queue); producers still settling keep settling, and so do
+        producers whose caches can still hold what is missing (send vector and depths: a dropped message is
+        fetched again from the cache, `take_fetches`). Call `dropped` first for the dropped items with send
+        vectors, so what follows them waits for no more."""
         out: list[Any] = []
         if self.held:
             for src, st in self._sources.items():
                 if st.buf and st.next is not None:
+                    if st.floor is not None and self._done(st) is not None and \
+                            self._cached(st, st.buf[min(st.buf)][0]) is not None:
+                        continue
                     st.settled = now
                     self._release(src, now, out)
         return out
@@ -350,21 +468,92 @@ class CausalOrder:
         if idx is not None and 4 * idx + 4 <= len(vec):
             known = st.known
             if known is None:
-                known = st.known = [0] * (len(vec) // 4)
+                known = st.known = [0] * self._streams
             own = int.from_bytes(vec[4 * idx:4 * idx + 4], "little") + 1
             if own > known[idx]:
                 known[idx] = own
 
-    @staticmethod
-    def _complete(st: _Source, item: Any) -> bool | None:
+    def _complete(self, st: _Source, item: Any) -> bool | None:
         """Whether every message that preceded `item` has been delivered or is gone (None: no vector)."""
         order = item.extra
         known = st.known
-        if len(order) != 3 or known is None:
+        if len(order) != 3 or known is None or len(order[2]) < 4 * self._streams:
+            return None
+        return all(a <= b for a, b in zip(self._unpack(order[2]), known, strict=True))
+
+    def _done(self, st: _Source) -> list[int] | None:
+        """Per stream, how many of the producer's messages came before `st.next` (None: unknown)."""
+        last = st.last
+        if last is None:
+            return st.done
+        order = last.extra
+        if len(order) != 3 or len(order[2]) < 4 * self._streams:
+            return None
+        done = list(self._unpack(order[2]))
+        own = self._stream_index.get(last.key[last.key.rfind("/") + 1:])
+        if own is None:
+            return None
+        done[own] += 1
+        return done
+
+    def _cached(self, st: _Source, item: Any) -> bool | None:
+        """Whether a message missing before `item` (the head of the held items) can still come from the
+        producer's caches (False: all are gone; None: unknown, no depths or no release point)."""
+        order = item.extra
+        floor = st.floor
+        if floor is None or len(order) != 3 or len(order[2]) < 8 * self._streams:
+            return None
+        done = self._done(st)
+        if done is None:
             return None
         vec = order[2]
-        n = min(len(known), len(vec) // 4)
-        return all(int.from_bytes(vec[4 * i:4 * i + 4], "little") <= known[i] for i in range(n))
+        depth = self._unpack(vec, 4 * self._streams)
+        for t, before in enumerate(self._unpack(vec)):
+            if max(done[t], floor[t]) < before:  # stream t misses messages its cache still held
+                return True if depth[t] else None  # no cache on that stream: nothing says they come
+        return False
+
+    def _want(self, src: str, st: _Source, item: Any, now: float) -> None:
+        """Ask for every message missing before the newest held item that the caches can still hold
+        (`take_fetches`): per stream, from what was released up to its first held message."""
+        done, floor, buf = self._done(st), st.floor, st.buf
+        if done is None or floor is None or not buf:
+            return
+        st.fetched = now
+        n, names, index, unpack = self._streams, self._names, self._stream_index, self._unpack
+        top = buf[max(buf)][0]
+        upto = list(unpack(top.extra[2]))  # per stream: messages sent before the newest held item...
+        own = index.get(top.key[top.key.rfind("/") + 1:])
+        if own is not None:
+            upto[own] += 1  # ...and the newest itself
+        for held, _arrived in buf.values():  # a stream's first held message ends its missing range
+            t = index.get(held.key[held.key.rfind("/") + 1:])
+            order = held.extra
+            if t is not None and len(order) == 3 and len(order[2]) >= 4 * n:
+                i = int.from_bytes(order[2][4 * t:4 * t + 4], "little")
+                if i < upto[t]:
+                    upto[t] = i
+        depth = unpack(item.extra[2], 4 * n)
+        for t in range(n):
+            first = max(done[t], floor[t])
+            if depth[t] and first < upto[t]:
+                self._fetches.append((f"{src}/{names[t]}", first, upto[t] - 1))
+
+    def take_fetches(self) -> list[tuple[str, int, int]]:
+        """Gaps to ask of the producers' caches now: (stream key, first, last own index, inclusive). The
+        caller queries ``<key>/@adv/pub/**?_sn=<first>..<last>`` (`fetch_selector`) and feeds the replies
+        in like samples; `arrange` puts them in place."""
+        out, self._fetches = self._fetches, []
+        return out
+
+    def _start_at(self, st: _Source, head: int) -> None:
+        """Release from `head` on (settled, or a gap before it given up)."""
+        st.next = head
+        st.last = None
+        assert st.buf is not None
+        order = st.buf[head][0].extra
+        st.done = list(self._unpack(order[2])) if len(order) == 3 and len(order[2]) >= 4 * self._streams \
+            else None
 
     def _release(self, src: str, now: float, out: list[Any]) -> None:
         st = self._sources[src]
@@ -377,23 +566,49 @@ class CausalOrder:
             if buf and buf[head][1] > st.settled and now - st.since < max(self.vector_hold, self.hold) and \
                     self._complete(st, buf[head][0]) is False:
                 return  # a stream has not delivered what preceded the first item yet (its history is late)
-            st.next = head
+            if buf:
+                self._start_at(st, head)
+            else:
+                st.next = head
         while buf:
             if st.next in buf:
-                out.append(buf.pop(st.next)[0])
+                item = buf.pop(st.next)[0]
+                out.append(item)
+                st.last = item
                 self.held -= 1
                 st.next += 1
                 continue
             head = min(buf)
             item, arrived = buf[head]
-            if self._complete(st, item) is False:
-                wait = max(self.vector_hold, self.hold)  # a stream has not delivered that far: still coming
+            cached = self._cached(st, item)
+            if cached is None:
+                if self._complete(st, item) is False:
+                    wait = max(self.vector_hold, self.hold)  # a stream has not delivered that far: still coming
+                else:
+                    wait = self.history_hold if arrived < st.since + self.settle else self.hold
+            elif cached:
+                wait = max(self.vector_hold, self.hold)  # its messages can still be recovered
             else:
-                wait = self.history_hold if arrived < st.since + self.settle else self.hold
+                wait = 0.0  # none of them is cached any more
+                self.gaps_gone += 1
             if arrived > st.settled and now - arrived < wait:
+                if cached and now - arrived >= self.fetch_after and now - st.fetched >= self.refetch:
+                    self._want(src, st, item, now)
                 return  # a gap behind a recent item: wait for the transport to recover it
             self.gaps_given_up += 1
-            st.next = head  # the gap is given up: what fills it later passes through as an old counter
+            self._start_at(st, head)  # given up: what fills it later passes through as an old counter
+
+    def _overflow(self, now: float, out: list[Any]) -> None:
+        """More than `max_held` items held: the producers holding most give up their gaps."""
+        self.overflows += 1
+        for src, st in sorted(self._sources.items(), key=lambda kv: -len(kv[1].buf or ())):
+            if self.held <= self.max_held // 2:
+                break
+            if st.buf:
+                if st.next is None:
+                    self._start_at(st, min(st.buf))
+                st.settled = now
+                self._release(src, now, out)
 
     def _flush(self, src: str, out: list[Any]) -> None:
         st = self._sources.pop(src)
@@ -409,9 +624,11 @@ class CausalOrder:
             buf = st.buf
             if not buf:
                 continue
+            top = max(buf)
             out.extend(buf[c][0] for c in sorted(buf))
             self.held -= len(buf)
-            st.next = max(max(buf) + 1, st.next or 0)
+            if top + 1 > (st.next or 0):
+                st.next, st.last = top + 1, buf[top][0]
             st.settled = st.since
             buf.clear()
         return out

@@ -41,6 +41,8 @@ def add_rule_args(p: argparse.ArgumentParser) -> None:
             "max_message_bytes": "reject larger samples",
             "rate_limit": "robot/humans/objects samples per second per robot; more are dropped with an error record",
             "control_rate_limit": "task/episode/env messages per second per robot (own limiter)",
+            "rate_burst": "both limits are sustained: up to this many s worth may arrive at once (a recovered "
+                          "backlog)",
             "lost_grace": "close with robot-lost this many s after the robot's liveliness token disappears "
                           "(unless it returns or samples resume)",
         }.get(f.name) or RULE_HELP[f.name]

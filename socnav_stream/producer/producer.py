@@ -29,7 +29,13 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from socnav_stream.bus.advanced import CachePolicy, declare_publisher, is_zenoh_session, order_attachment
+from socnav_stream.bus.advanced import (
+    CachePolicy,
+    declare_publisher,
+    is_zenoh_session,
+    order_attachment,
+    pack_depths,
+)
 from socnav_stream.wire import keys
 from socnav_stream.wire.codec import encode
 from socnav_stream.wire.messages import (
@@ -97,6 +103,8 @@ class Producer:
         self._instance = os.urandom(8)  # with `_order`, the attachment that lets a subscriber restore send order
         self._order = 0
         self._sent = [0] * len(keys.STREAMS)  # messages sent per stream (the send vector)
+        # what each stream's cache holds: with the send vector, which of its messages can still be recovered
+        self._depths = pack_depths([self.cache.samples(s in _BULK) if self.advanced else 0 for s in keys.STREAMS])
         self._order_lock = threading.Lock()
         self._lock = threading.Lock()
         self._queryables = [session.declare_queryable(keys.stream(self.fleet, self.robot_id, s), self._answer)
@@ -142,7 +150,7 @@ class Producer:
             order = self._order
             self._order += 1
             sent = self._sent
-            attachment = order_attachment(self._instance, order, sent)
+            attachment = order_attachment(self._instance, order, sent, self._depths)
             sent[_STREAM_INDEX[stream]] += 1
             self._pubs[stream].put(payload, attachment=attachment)
 
