@@ -150,7 +150,7 @@ class AggregatorService(BusService):
         self._route: Callable[[Any], None] | None = None
         self.fetched = 0  # samples received from the caches for gaps (`_fetch_gaps`)
         self._instances: dict[str, bytes] = {}  # producer key → its instance last passed to `producer_seen`
-        self._drops_seen = 0  # bulk-queue drops already answered by giving up the gaps they leave
+        self._drops_seen = 0  # queue drops already answered (fetched again from the caches, or gaps given up)
         self._transports = -1  # transports open (from `watch_link`; -1: not known yet)
         self._base_hold = self._order.hold
         self._recover_until: float | None = None  # the reorder buffer's long hold ends then (see `_link`)
@@ -261,7 +261,9 @@ class AggregatorService(BusService):
         """The batch (plus held items now due) in each robot's send order (`bus.advanced.CausalOrder`); a
         reported miss releases what waits behind that robot's gap, and so does a drop by this service's own
         full bulk queue for every gap (a dropped sample never comes back: waiting `hold` s for it would only
-        stall the robots behind it and make the overload worse; the sequence accounting reports it lost).
+        stall the robots behind it and make the overload worse; the sequence accounting reports it lost),
+        except where the producer's caches can still hold what is missing: those gaps are fetched from the
+        caches (`_fetch_gaps`), and a completed fetch ("fetched" items) says what is gone.
         Receive times are made non-decreasing along that order, so the control hold below keeps it."""
         now = time.monotonic()
         ready: list[Inbound] = []
@@ -281,8 +283,9 @@ class AggregatorService(BusService):
             for key, order in self.take_dropped_orders():  # exactly what will never come (send vectors)
                 ready += self._order.dropped(key, order, now)
             ready += self._order.give_up_all(now)
-        if self._order._fetches:
-            self._fetch_gaps(self._order.take_fetches())
+        fetches = self._order.take_fetches()
+        if fetches:  # gaps still open that the caches can fill
+            self._fetch_gaps(fetches)
         instances = self._instances
         for item in ready:
             if isinstance(item.extra, tuple):

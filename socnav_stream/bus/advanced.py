@@ -543,7 +543,9 @@ class CausalOrder:
         """Gaps to ask of the producers' caches now: (stream key, first, last own index, inclusive). The
         caller queries ``<key>/@adv/pub/**?_sn=<first>..<last>`` (`fetch_selector`) and feeds the replies
         in like samples; `arrange` puts them in place."""
-        out, self._fetches = self._fetches, []
+        out = self._fetches
+        if out:
+            self._fetches = []
         return out
 
     def _start_at(self, st: _Source, head: int) -> None:
