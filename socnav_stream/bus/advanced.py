@@ -440,9 +440,8 @@ class CausalOrder:
         if self.held:
             for src, st in self._sources.items():
                 if st.buf and st.next is not None:
-                    if st.floor is not None and self._done(st) is not None and \
-                            self._cached(st, st.buf[min(st.buf)][0]) is not None:
-                        continue
+                    if self._cached(st, st.buf[min(st.buf)][0]) is not None:
+                        continue  # exact mode (depths and a release point): fetched again, not given up
                     st.settled = now
                     self._release(src, now, out)
         return out
