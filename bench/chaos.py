@@ -9,9 +9,10 @@ episodes and everything is awaited; the table compares what was sent with the ar
 sent, archived, lost (reported), lost (silent, must be 0), episodes lost / split / merged (0), scored twice
 (0), unscored, episodes closed early (a reason other than the robot's `end`), the aggregator's
 `link_downs` (outages it saw on its own link) and `outside_episode` + `late` samples (router scenario: one
-aggregator run), and time to score (end sent -> score received; median and max; the max is the time to
-score after recovery). `--baseline` adds the router scenario with `--outage-grace 0` (timeouts not
-suspended while the aggregator's link is down: the behaviour before issue 9's fix), side by side.
+aggregator run), and time to score (end sent -> score received on the bus or recorded in the archive,
+polled every 2 s; median and max; the max is the time to score after recovery). `--baseline` adds the
+router scenario with `--outage-grace 0` (timeouts not suspended while the aggregator's link is down: the
+behaviour before issue 9's fix), side by side.
 """
 
 from __future__ import annotations
@@ -95,6 +96,23 @@ class Cluster:
         self.aggregator = self.start_aggregator()
         wait_until(lambda: self.alive("worker", "w-bench"), 60, message="the worker")
 
+    def recorded(self) -> list[dict[str, Any]]:
+        """The score records in the archive (`.scores/`): what the aggregator recorded, including scores
+        published while this watching session was cut off by an outage (it has no cache to recover them)."""
+        out = []
+        for path in self.archive.glob("**/.scores/*/*.json"):
+            try:
+                out.append(json.loads(path.read_bytes()))
+            except (OSError, ValueError):
+                continue
+        return out
+
+    def scored(self) -> set[tuple[str, str, str]]:
+        """Episodes with a score seen on the bus or recorded in the archive."""
+        for s in self.recorded():
+            self.score_at.setdefault((s["fleet"], s["robot"], s["episode"]), time.monotonic())
+        return set(self.score_at)
+
     def _on_score(self, sample: Any) -> None:
         s = json.loads(sample.payload.to_bytes())
         self.scores.append(s)
@@ -130,6 +148,8 @@ class Cluster:
 
 def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[Any, list[float], float, dict[str, Any]]:
     rng = random.Random(args.seed)
+    if args.keep:
+        os.makedirs(args.keep, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="socnav-chaos-", dir=args.keep) as tmp:
         c = Cluster(Path(tmp), agg_args)
         session = open_session(mode="client", connect=[c.ep])
@@ -157,16 +177,16 @@ def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[A
                 runner.stop()
             want = {(fleet, e.robot, e.episode) for r in robots for e in r.episodes if e.ended}
             try:
-                wait_until(lambda: want <= set(c.score_at), args.settle, interval=0.5)
+                wait_until(lambda: want <= c.scored(), args.settle, interval=2.0)
             except AssertionError:
-                print(f"{scenario}: {len(want - set(c.score_at))} episode(s) not scored within {args.settle:g} s")
+                print(f"{scenario}: {len(want - c.scored())} episode(s) not scored within {args.settle:g} s")
             elapsed = time.monotonic() - t0
             ended = {(fleet, e.robot, e.episode): e.ended_at for r in robots for e in r.episodes if e.ended}
             delays = [c.score_at[k] - t for k, t in ended.items() if k in c.score_at]
             wait_until(lambda: c.counters.get("samples", 0) > 0, 10, message="an aggregator status")
             early = Counter(r for k, r in c.reasons.items() if k[0] == fleet and r != "goal reached")
             wanted = ("queue_dropped", "order_held", "order_gaps_given_up", "order_gaps_gone", "order_resumed",
-                      "order_overflows", "gap_fetches", "gap_fetched", "lost", "episodes_resumed")
+                      "order_overflows", "order_stale", "gap_fetches", "gap_fetched", "lost", "episodes_resumed")
             print(f"  {scenario}: last aggregator run's counters: "
                   + ", ".join(f"{n}={c.counters.get(n, 0)}" for n in wanted))
             extra = {"early": sum(early.values()), "reasons": dict(early),
@@ -174,7 +194,7 @@ def run(scenario: str, args: argparse.Namespace, agg_args: list[str]) -> tuple[A
         finally:
             session.close()
             c.close()  # the aggregator finishes its closes (final MCAP files) before the archive is checked
-        rep = check_archive(c.archive, fleet, robots, c.scores)
+        rep = check_archive(c.archive, fleet, robots, c.scores + c.recorded())
         if rep.problems:  # the temporary directory goes away: show what the aggregator complained about
             bad = [ln for ln in (Path(tmp) / "aggregator.log").read_text(errors="replace").splitlines()
                    if "ERROR" in ln or "Traceback" in ln]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import threading
 import time
 
 from socnav_stream.bus.advanced import CausalOrder
@@ -83,7 +84,8 @@ def test_a_send_vector_holds_a_gap_as_long_as_a_stream_has_not_delivered_that_fa
     assert order.arrange([], now=20.0) == []  # robot #1 has not come, and nothing after it on its stream
     assert counters(order.arrange([r2], now=20.1)) == [2, 3]  # delivered past it, `hold` long over
     assert order.gaps_given_up == 1
-    assert counters(order.arrange([r1], now=23.3)) == [1]  # a straggler passes through (the seq check drops it)
+    # the straggler was sent before the episode message already applied: withheld, not applied out of place
+    assert order.arrange([r1], now=23.3) == [] and order.take_stale() == [r1]
 
 
 def test_a_new_producer_s_late_history_is_waited_for_past_the_old_limits():
@@ -203,27 +205,54 @@ def test_a_gap_whose_messages_the_caches_no_longer_hold_is_given_up_at_once():
     assert counters(order.arrange([sent[9]], now=11.0)) == [9, 10, 11] and order.gaps_gone == 1
 
 
-def test_a_cached_gap_that_never_comes_is_given_up_after_vector_hold_and_a_miss_ends_it_sooner():
+def test_a_cached_gap_that_never_comes_is_given_up_after_cached_hold_and_a_miss_ends_it_sooner():
     p = CachedSender()
     first = p.send("robot")
     p.send("humans")  # recoverable (cached) but never arrives
     rest = [p.send("robot") for _ in range(2)]
-    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=30.0)
+    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=10.0, cached_hold=30.0)
     assert counters(order.arrange([first], now=0.0)) == [0]
     assert order.arrange(rest, now=0.1) == []
-    assert order.arrange([], now=10.0) == []  # past `hold`: still cached, still waited for
-    assert counters(order.arrange([], now=30.2)) == [2, 3] and order.gaps_given_up == 1
+    assert order.arrange([], now=10.0) == []  # past `hold` and `vector_hold`: still cached, still waited for
+    order.link(False, now=20.0)
+    assert order.arrange([], now=40.0) == []  # cut off from the bus: waited for without limit
+    order.link(True, now=45.0)
+    assert order.arrange([], now=74.9) == []  # `cached_hold` counts from the link's return
+    assert counters(order.arrange([], now=75.1)) == [2, 3] and order.gaps_given_up == 1
     assert ("socnav/f/r/humans", 0, 0) in order.take_fetches()  # asked of the cache meanwhile
     q = CachedSender(b"c2")
     first = q.send("robot")
     q.send("humans")
     later = q.send("robot")
-    assert counters(order.arrange([first], now=40.0)) == [0]
-    assert order.arrange([later], now=40.1) == []
-    assert order.give_up(later.key, now=41.0) == []  # a miss reported by Zenoh: asked of the cache instead
+    assert counters(order.arrange([first], now=80.0)) == [0]
+    assert order.arrange([later], now=80.1) == []
+    assert order.give_up(later.key, now=81.0) == []  # a miss reported by Zenoh: asked of the cache instead
     assert order.take_fetches() == [("socnav/f/r/humans", 0, 0)]
-    assert counters(order.fetched("socnav/f/r/humans", 0, 0, set(), now=41.5)) == [2]  # not there: gone
+    # an empty reply proves nothing (the query may not have reached the publisher): still waited for
+    assert order.fetched("socnav/f/r/humans", 0, 0, set(), now=81.5) == [] and order.gaps_gone == 0
+    # a reply that starts later proves what is before it gone
+    assert counters(order.fetched("socnav/f/r/humans", 0, 1, {1}, now=82.0)) == [2]
     assert order.gaps_gone == 1
+
+
+def test_an_empty_fetch_waits_and_the_newest_send_vector_proves_an_evicted_gap_gone():
+    """A gap whose fetch came back empty (an outage: the query never reached the publisher) is not given
+    up; once a newer message's send vector shows that stream's cache has moved past the gap (more than its
+    depth sent since), the gap is given up at once."""
+    p = CachedSender(depth=3)
+    first = p.send("robot")
+    p.send("humans")  # lost
+    later = p.send("robot")
+    order = CausalOrder(hold=3.0, settle=0.0, vector_hold=30.0)
+    assert counters(order.arrange([first], now=0.0)) == [0]
+    assert order.arrange([later], now=0.1) == []
+    assert order.fetched("socnav/f/r/humans", 0, 0, set(), now=1.5) == [] and order.gaps_gone == 0
+    humans = [p.send("humans") for _ in range(2)]  # humans #1, #2: the cache (depth 3) still holds #0
+    assert order.arrange(humans, now=2.0) == [] and order.gaps_gone == 0
+    humans.append(p.send("humans"))  # humans #3: sent after 4 humans, #0 is out of the cache
+    newest = p.send("robot")
+    out = order.arrange([humans[-1], newest], now=2.5)
+    assert counters(out) == [2, 3, 4, 5, 6] and order.gaps_gone == 1 and order.waiting() == 0
 
 
 def test_held_items_beyond_the_budget_are_released_with_their_gaps_given_up():
@@ -248,7 +277,16 @@ def test_a_gap_still_open_after_fetch_after_is_asked_of_the_caches_by_sequence_n
     assert order.arrange([], now=1.2) == []
     assert order.take_fetches() == [("socnav/f/r/robot", 1, 1), ("socnav/f/r/humans", 0, 1)]
     assert order.arrange([], now=3.0) == [] and order.take_fetches() == []  # not again before `refetch`
-    assert counters(order.arrange(sent[3:6], now=3.5)) == [3, 4, 5, 6]  # the replies fill it, in order
+    assert order.arrange([], now=6.5) == [] and order.take_fetches() == []  # nor while those are outstanding
+    for key, first, last in [("socnav/f/r/robot", 1, 1), ("socnav/f/r/humans", 0, 1)]:
+        assert order.fetched(key, first, last, (), now=6.6) == []  # completed, nothing returned (an outage)
+    assert order.arrange([], now=6.7) == [] and len(order.take_fetches()) == 2  # asked again
+    for key, first, last in [("socnav/f/r/robot", 1, 1), ("socnav/f/r/humans", 0, 1)]:
+        order.fetched(key, first, last, (), now=6.8)
+    order.fetch_soon(now=7.0)  # e.g. the link came back: what was asked while it was down is asked again...
+    assert order.arrange([], now=7.5) == [] and order.take_fetches() == []
+    assert order.arrange([], now=8.1) == [] and len(order.take_fetches()) == 2  # ...`fetch_after` s later
+    assert counters(order.arrange(sent[3:6], now=8.5)) == [3, 4, 5, 6]  # the replies fill it, in order
 
 
 def test_a_producer_s_cache_answers_a_fetch_by_its_stream_indices(bus_pair):
@@ -297,3 +335,56 @@ def test_an_item_our_own_queue_dropped_is_fetched_again_not_given_up_when_the_ca
     assert order.give_up_all(now=0.2) == [] and order.gaps_given_up == 0
     assert order.arrange([], now=1.5) == [] and order.take_fetches() == [("socnav/f/r/robot", 1, 1)]
     assert counters(order.arrange([r1], now=1.8)) == [1, 2]
+
+
+def test_a_straggler_sent_before_a_released_end_is_withheld_and_one_of_the_same_episode_passes():
+    """A gap given up lets the episode's `end` and the next `start` go ahead; its samples arriving later
+    would land in the next episode: they are withheld (`take_stale`). A straggler with no control message
+    released after it still belongs to the open episode and passes; a plain duplicate passes too."""
+    p = Sender()
+    r0, r1, r2, end, start, r3 = (p.send(s) for s in ("robot", "robot", "robot", "episode", "episode", "robot"))
+    order = CausalOrder(hold=3.0, settle=0.0)
+    assert counters(order.arrange([r0], now=0.0)) == [0]
+    assert order.arrange([r2], now=0.1) == []  # robot #1 missing
+    assert counters(order.arrange([], now=3.2)) == [2] and order.gaps_given_up == 1
+    assert counters(order.arrange([r1], now=3.3)) == [1] and order.take_stale() == []  # same episode: passes
+    q = Sender(b"v2")
+    q0, q1, q2, qend, qstart, q3 = (q.send(s) for s in ("robot", "robot", "robot", "episode", "episode", "robot"))
+    assert counters(order.arrange([q0], now=10.0)) == [0]
+    assert order.arrange([q2, qend, qstart, q3], now=10.1) == []  # robot #1 missing
+    assert counters(order.arrange([], now=13.2)) == [2, 3, 4, 5]  # given up: end, start go ahead
+    assert order.arrange([q1], now=13.3) == [] and order.take_stale() == [q1]  # sent before the end: withheld
+    assert order.take_stale() == []
+    assert counters(order.arrange([q0, qend], now=13.4)) == [0, 3]  # duplicates of released items pass
+    del end, start, r3
+
+
+def test_a_late_subscriber_s_history_is_bounded_per_publisher_and_the_rest_is_fetched_by_number(bus_pair):
+    """On real Zenoh: an advanced subscriber joining late with `history_samples=5` gets each producer
+    stream's last 5 messages as history (a restarted aggregator does not replay every cache in full); the
+    older ones are still in the cache and come back by sequence number (`fetch_cached`)."""
+    from socnav_stream.bus.advanced import declare_subscriber, fetch_cached, read_order
+    from socnav_stream.producer import Producer
+    from socnav_stream.testing import wait_until
+
+    services, robots = bus_pair
+    with Producer(robots, "fh", "rh") as prod:
+        for k in range(40):
+            prod.robot(0.01 * k, 0.0, 0.0)
+        time.sleep(0.5)
+        seen: list[int] = []
+
+        def own(sample) -> int:
+            return struct.unpack_from("<6I", read_order(sample)[2])[0]
+
+        sub = declare_subscriber(services, "socnav/fh/**", lambda s: seen.append(own(s)), history_samples=5)
+        try:
+            wait_until(lambda: len(seen) >= 5, timeout=20, message="the late joiner's history")
+            time.sleep(1.0)  # nothing more comes
+            assert sorted(seen) == [35, 36, 37, 38, 39]
+            fetched: list[int] = []
+            done = threading.Event()
+            fetch_cached(services, "socnav/fh/rh/robot", 0, 34, lambda s: fetched.append(own(s)), done.set)
+            assert done.wait(15) and sorted(fetched) == list(range(35))
+        finally:
+            sub.undeclare()

@@ -92,6 +92,29 @@ def test_link_up_restarts_the_idle_clocks_and_lost_timers_and_recovered_samples_
     assert agg.counters["outside_episode"] == 0
 
 
+def test_a_robot_not_heard_from_since_the_link_came_back_gets_the_outage_grace_not_the_idle_timeout(tmp_path):
+    """With many robots the routes to some producers come back seconds after the aggregator's own link: a
+    robot heard from since the reconnection is back on `idle_timeout`; one not heard from waits up to
+    `outage_grace` from the reconnection, then closes as idle."""
+    agg, sink = make(tmp_path)
+    open_with_samples(agg, "r1", 5)
+    open_with_samples(agg, "r2", 5)
+    agg.link_down(0.5)
+    agg.link_up(3.0)
+    put(agg, "r2", "robot", robot_sample(NOW + 0.5), 3.5)  # r2 is heard from again, r1 is not
+    agg.tick(8.6)
+    assert {r: c.reason for r, c in closed(sink).items()} == {"r2": "idle-timeout"}  # 5 s after its sample
+    agg.tick(32.9)
+    assert "r1" not in closed(sink)  # unheard: `outage_grace` (30 s) from the reconnection
+    for k in range(5, 25):  # its samples of the outage, recovered late
+        put(agg, "r1", "robot", robot_sample(NOW + 0.1 * k), 32.95)
+    agg.tick(37.0)
+    assert "r1" not in closed(sink)  # heard from: the usual idle clock from its samples
+    agg.tick(38.0)
+    ep = closed(sink)["r1"]
+    assert ep.reason == "idle-timeout" and ep.frames == 25 and agg.counters["outside_episode"] == 0
+
+
 def test_a_token_back_after_a_loss_restarts_the_idle_clock(tmp_path):
     """The robot's own link flapped (the aggregator's did not): its cache needs time to deliver the gap."""
     agg, sink = make(tmp_path)
@@ -136,14 +159,18 @@ def test_the_service_routes_link_items_to_the_core_and_reports_the_link_state(tm
     assert svc._order.hold == svc._base_hold
 
 
-def test_a_robot_whose_samples_wait_in_the_reorder_buffer_is_not_idle(tmp_path):
+def test_a_robot_whose_samples_wait_in_the_reorder_buffer_is_neither_idle_nor_lost(tmp_path):
     agg, sink = make(tmp_path)
     open_with_samples(agg, "r1", 5)
-    agg.robot_waiting(F, "r1", 3.0)  # its samples received at 3.0 wait for a gap to be recovered
-    agg.tick(7.8)
+    open_with_samples(agg, "r2", 5)
+    agg.robot_lost(F, "r2", now=1.0)
+    for now in (3.0, 20.0, 40.0):  # its messages still wait for a gap to be recovered (however long)
+        agg.robot_waiting(F, "r1", now)
+        agg.robot_waiting(F, "r2", now)
+        agg.tick(now + 4.9)
     assert closed(sink) == {}
-    agg.tick(8.1)
-    assert {r: c.reason for r, c in closed(sink).items()} == {"r1": "idle-timeout"}
+    agg.tick(45.1)  # nothing waits any more: the usual clocks from the last wait
+    assert {r: c.reason for r, c in closed(sink).items()} == {"r1": "idle-timeout", "r2": "robot-lost"}
 
 
 def test_router_kill9_longer_than_idle_timeout_and_lost_grace_loses_nothing(tmp_path):

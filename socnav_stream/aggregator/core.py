@@ -717,13 +717,18 @@ class Aggregator:
                 ep.last_robot_rx = max(now, ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx)
             state.lost_at = None
 
-    def robot_waiting(self, fleet: str, robot: str, rx: float) -> None:
-        """Samples of the robot received at `rx` wait in the service's reorder buffer for a gap (recovery
-        from its producer's cache): it is sending, so its episode is not idle before `rx`."""
+    def robot_waiting(self, fleet: str, robot: str, now: float) -> None:
+        """Messages of the robot wait in the service's reorder buffer at `now` for a gap (recovery from its
+        producer's cache): they are applied once it is filled, so its episode is neither idle nor lost
+        before `now` (the buffer's own limits bound the wait)."""
         state = self.robots.get((fleet, robot))
         ep = state.episode if state is not None else None
-        if ep is not None and (ep.last_robot_rx is None or rx > ep.last_robot_rx):
-            ep.last_robot_rx = rx
+        if ep is None:
+            return
+        if ep.last_robot_rx is None or now > ep.last_robot_rx:
+            ep.last_robot_rx = now
+        if state is not None and state.lost_at is not None and now > state.lost_at:
+            state.lost_at = now
 
     def link_down(self, now: float | None = None) -> None:
         """This aggregator has no transport at all (its router is down): no idle or robot-lost close for at

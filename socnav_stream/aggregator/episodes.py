@@ -116,6 +116,7 @@ class EpisodeMachine:
         self.rules = host.rules
         self.link_down_at: float | None = None  # when this aggregator lost its last transport (see `expire`)
         self.quiet_until = float("-inf")  # idle timeouts count from here at the earliest (`Aggregator.start`)
+        self.reconnected_at = float("-inf")  # when the transport last came back (`link_up`)
 
     # ------------------------------------------------------------------ samples
 
@@ -273,10 +274,12 @@ class EpisodeMachine:
     def link_up(self, states: Iterator[RobotState], now: float) -> None:
         """A transport is back at `now`: the idle clocks of open episodes and the robot-lost timers restart
         from `now`, so what the producers' caches recover has time to arrive (tokens still missing then
-        close `lost_grace` s later)."""
+        close `lost_grace` s later). A robot not heard from since gets `outage_grace` s instead of
+        `idle_timeout` (`expire`): with many robots, the routes to some producers take longer to come back."""
         if self.link_down_at is None:
             return
         self.link_down_at = None
+        self.reconnected_at = now
         for state in states:
             ep = state.episode
             if ep is None:
@@ -303,6 +306,8 @@ class EpisodeMachine:
                 state.lost_at = None
                 self.close(state, "robot-lost")
             elif now - last > self.rules.idle_timeout:
+                if last <= self.reconnected_at and now - self.reconnected_at < self.rules.outage_grace:
+                    continue  # not heard from since the transport came back: its routes may not be back yet
                 self.close(state, "idle-timeout")
 
 

@@ -143,12 +143,18 @@ class AggregatorService(BusService):
         self._fetches: queue.Queue[str | None] = queue.Queue(maxsize=1000)
         self._fetcher: threading.Thread | None = None
         self.history_age: float | None = 30.0  # s of producer-cache history fetched on start (late join)
+        # ...and at most this many messages per stream (None: the whole cache; what is older and missing is
+        # then fetched by sequence number from the resume point). The whole cache measured better: with 100
+        # per stream, 20 robots x 10 kills lost 162 samples to idle closes, with the whole cache none
+        self.history_samples: int | None = None
         # each robot's messages in the order it sent them, across its streams; a gap that a producer's send
         # vector says is still coming is waited for as long as the caches can still deliver it
         self._order = CausalOrder(vector_hold=self.core.rules.outage_grace, resume=self._resume_point)
         self._order_rx = float("-inf")
         self._route: Callable[[Any], None] | None = None
         self.fetched = 0  # samples received from the caches for gaps (`_fetch_gaps`)
+        self._fetch_inflight = 0  # samples asked of the caches whose fetch has not completed yet
+        self._stale_logged = float("-inf")
         self._instances: dict[str, bytes] = {}  # producer key → its instance last passed to `producer_seen`
         self._drops_seen = 0  # queue drops already answered (fetched again from the caches, or gaps given up)
         self._transports = -1  # transports open (from `watch_link`; -1: not known yet)
@@ -163,17 +169,19 @@ class AggregatorService(BusService):
         """Subscribe (scores before anything is announced), then resume the previous run's episodes."""
         scores = self.sample_callback("score", priority=True)
         # enqueue only: the leaf decides the kind and the queue
-        route = self.routing_callback({**dict.fromkeys(BULK, ("sample", False, True)),
-                                       **dict.fromkeys(PRIORITY, ("control", True, True)),
-                                       "score": ("score", True, False)})
-        self._route = route  # also takes the samples fetched from the producers' caches (`_fetch_gaps`)
+        routes = {**dict.fromkeys(BULK, ("sample", False, True)), **dict.fromkeys(PRIORITY, ("control", True, True)),
+                  "score": ("score", True, False)}
+        route = self.routing_callback(routes)
+        # the samples fetched from the producers' caches (`_fetch_gaps`): never dropped, the fetch budget bounds them
+        self._route = self.routing_callback(routes, force=True)
 
         for kx in self.key_exprs:
             fleet = _fleet_of(kx)
             self.declare(self.session.declare_subscriber(f"{keys.ROOT}/{fleet}/*/episodes/*/score", scores))
             # zenoh.ext advanced subscriber: misses recovered from the producers' caches, history for a late
             # or restarted aggregator, unrecoverable misses as "miss" items (bus/advanced.py)
-            self.subscribe_advanced(kx, callback=route, history_age=self.history_age)
+            self.subscribe_advanced(kx, callback=route, history_age=self.history_age,
+                                    history_samples=self.history_samples)
             self.queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory", "query")
         self.watch_liveliness(keys.alive("robot", "**"))
         self.watch_link()  # no transport at all (router down): timeouts wait, the caches recover the gap
@@ -273,6 +281,7 @@ class AggregatorService(BusService):
                 ready += self._order.give_up(item.key, now)
             elif item.kind == "fetched":  # a gap fetch from the caches completed (`_fetch_gaps`)
                 first, last, got = item.extra
+                self._fetch_inflight -= last - first + 1
                 ready += self._order.fetched(item.key, first, last, got, now)
                 fetched = True
         ready += self._order.arrange([i for i in batch if i.kind != "fetched"] if fetched else list(batch), now)
@@ -283,9 +292,16 @@ class AggregatorService(BusService):
             for key, order in self.take_dropped_orders():  # exactly what will never come (send vectors)
                 ready += self._order.dropped(key, order, now)
             ready += self._order.give_up_all(now)
+        stale = self._order.take_stale()
+        if stale:
+            self._stale(stale)
         fetches = self._order.take_fetches()
         if fetches:  # gaps still open that the caches can fill
-            self._fetch_gaps(fetches)
+            unsent = self._fetch_gaps(fetches) if self.core.machine.link_down_at is None else fetches
+            if unsent:  # cut off from the bus (asked again once the link is back, `_link`) or over the budget
+                self.counters["gap_fetch_deferred"] = self.counters.get("gap_fetch_deferred", 0) + len(unsent)
+                for key, first, last in unsent:
+                    ready += self._order.fetched(key, first, last, (), now)
         instances = self._instances
         for item in ready:
             if isinstance(item.extra, tuple):
@@ -301,22 +317,25 @@ class AggregatorService(BusService):
                     self._order_rx = item.rx
         return ready
 
-    def _fetch_gaps(self, gaps: list[tuple[str, int, int]]) -> None:
+    def _fetch_gaps(self, gaps: list[tuple[str, int, int]]) -> list[tuple[str, int, int]]:
         """Ask the producers' caches for the messages `CausalOrder` still waits for (stream key, first, last
         index): the replies come back through the subscription's own routing callback, as samples.
 
         Zenoh's advanced subscriber recovers gaps itself, but drops a publisher's history that arrives after
         that publisher's first live sample (seen with 20 producers after a restart); the cache still holds
-        it, so it is asked for by sequence number, the way the subscriber's own recovery does."""
+        it, so it is asked for by sequence number, the way the subscriber's own recovery does. Returns the gaps
+        not asked for (over the budget, or no Zenoh session)."""
         route = self._route
         if route is None or not is_zenoh_session(self.session):
-            return
-        # the replies land in the bulk queue: ask for at most half its free room per round (the rest is
-        # asked for again `CausalOrder.refetch` s later), so a fetch never overflows it
-        budget = max(0, self.queue_capacity("bulk") - self.queue_depth("bulk")) // 2
+            return gaps
+        # the replies land in the bulk queue past its capacity (never dropped): ask for at most half its free
+        # room, less what earlier fetches may still return (the rest is asked for `CausalOrder.refetch` s
+        # later), so the queue holds at most 1.5 times its capacity
+        budget = max(0, self.queue_capacity("bulk") - self.queue_depth("bulk") - self._fetch_inflight) // 2
+        unsent = []
         for key, first, last in gaps:
             if budget <= 0:
-                self.counters["gap_fetch_deferred"] = self.counters.get("gap_fetch_deferred", 0) + 1
+                unsent.append((key, first, last))
                 continue
             last = min(last, first + budget - 1)
             budget -= last - first + 1
@@ -330,15 +349,19 @@ class AggregatorService(BusService):
                 self.fetched += 1
                 route(sample)
 
+
             def on_done(key: str = key, first: int = first, last: int = last, got: set[int] = got) -> None:
                 # after its replies, on the same queue: what the cache did not return is gone
                 self.post("fetched", key=key, extra=(first, last, frozenset(got)), queue="bulk")
 
             try:
                 fetch_cached(self.session, key, first, last, on_sample, on_done)
+                self._fetch_inflight += last - first + 1
                 self.counters["gap_fetches"] = self.counters.get("gap_fetches", 0) + 1
             except BusError:  # a closed session: the gap is given up by its time limit
                 self.counters["gap_fetch_failed"] = self.counters.get("gap_fetch_failed", 0) + 1
+                unsent.append((key, first, last))
+        return unsent
 
     def handle_batch(self, batch: Sequence[Inbound]) -> None:
         """Apply a batch: producers' messages in their send order (`_arrange`); control messages without an
@@ -424,6 +447,18 @@ class AggregatorService(BusService):
         self.core.count("transport_missed", int(count))
         log.warning("transport: %d sample(s) of %s could not be recovered from the producer's cache", count, key)
 
+    def _stale(self, items: list[Inbound]) -> None:
+        """Count (`order_stale`) and log stragglers that arrived after a later control message of their robot
+        was applied (`CausalOrder.take_stale`): not applied, so no episode takes samples of another; their
+        sequence numbers stay gaps, reported lost with their episode by the sequence accounting."""
+        self.core.count("order_stale", len(items))
+        now = time.monotonic()
+        if now - self._stale_logged >= 1.0:  # at most one line a second
+            self._stale_logged = now
+            log.warning("transport: %d sample(s) (e.g. %s) arrived after a later task/episode message of their "
+                        "robot had been applied: not archived, reported lost with their episode (order_stale)",
+                        len(items), items[0].key)
+
     def _publish(self, key: str, payload: bytes) -> None:
         # announcements can be MBs (inline trajectory): BLOCK, so no fragment is dropped under load
         self.publish(key, payload, block=key.endswith("/closed"))
@@ -444,6 +479,7 @@ class AggregatorService(BusService):
         was_down = self.core.machine.link_down_at is not None
         self._transports = n
         grace = self.core.rules.outage_grace
+        self._order.link(n > 0, time.monotonic())  # cached gaps: not given up while down, fetched on return
         if n == 0:
             self.core.link_down(rx)
             self._order.hold = max(self._base_hold, grace)
@@ -460,11 +496,11 @@ class AggregatorService(BusService):
         if self._order.waiting():
             self.handle_batch([])  # items held for a gap or a new robot's history that are now due
             if self._order.waiting() and now - self._waiting_at >= 0.2:
-                self._waiting_at = now  # robots whose samples wait for a gap are sending: not idle
-                for src, rx in self._order.holding().items():
-                    parts = src.split("/")
+                self._waiting_at = now  # robots whose samples wait for a gap are not idle
+                for src in self._order.holding():  # their held items are applied once the gap is filled:
+                    parts = src.split("/")  # not idle before that, however long the recovery takes
                     if len(parts) == 3:
-                        self.core.robot_waiting(parts[1], parts[2], rx)
+                        self.core.robot_waiting(parts[1], parts[2], now)
         caught_up = self.queue_depth("bulk") == 0 and not self._held
         self.core.tick(now if caught_up else min(now, self._bulk_pos))
 

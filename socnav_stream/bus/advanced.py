@@ -144,7 +144,8 @@ class AdvancedSubscription:
 
 def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], None], *,
                        on_miss: Callable[[str, int], None] | None = None, history: bool = True,
-                       history_age: float | None = 30.0, periodic_queries: float | None = None) -> AdvancedSubscription:
+                       history_age: float | None = 30.0, history_samples: int | None = None,
+                       periodic_queries: float | None = None) -> AdvancedSubscription:
     """An advanced subscriber on `key_expr` that recovers missed samples from the publishers' caches.
 
     session: an open `zenoh.Session`.
@@ -156,6 +157,8 @@ def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], N
         restarts gets what the caches still hold).
     history_age: fetch at most this many seconds of history (applies when the publisher's session
         timestamps its samples; else the cache depth bounds it).
+    history_samples: fetch at most this many of each publisher's last samples as history (None: its whole
+        cache).
     periodic_queries: recover by querying every this many seconds instead of by heartbeat (for
         publishers without heartbeat).
     Raises BusError when Zenoh refuses the declaration.
@@ -164,7 +167,8 @@ def declare_subscriber(session: Any, key_expr: str, on_sample: Callable[[Any], N
 
     recovery = (RecoveryConfig(periodic_queries=periodic_queries, heartbeat=None) if periodic_queries
                 else RecoveryConfig(periodic_queries=None, heartbeat=True))
-    hist = HistoryConfig(detect_late_publishers=True, max_age=history_age) if history else None
+    hist = HistoryConfig(detect_late_publishers=True, max_age=history_age, max_samples=history_samples) \
+        if history else None
     try:
         sub = declare_advanced_subscriber(session, key_expr, on_sample, history=hist, recovery=recovery,
                                           subscriber_detection=True)
@@ -256,6 +260,9 @@ def read_order(sample: Any) -> tuple[bytes, int] | tuple[bytes, int, bytes] | No
     return None
 
 
+_MAX_SKIPPED = 64  # given-up counter ranges remembered per producer (stragglers of older ones pass)
+
+
 @dataclass
 class _Source:
     instance: bytes
@@ -268,6 +275,10 @@ class _Source:
     done: list[int] | None = None  # per stream: messages before `next` (when `last` is None: a seed, a give-up)
     floor: list[int] | None = None  # per stream: indices below are no longer in the producer's cache
     fetched: float = float("-inf")  # when its missing messages were last asked of the caches (`take_fetches`)
+    pending: int = 0  # fetches handed out whose completion (`fetched`) has not come back yet
+    skipped: list[tuple[int, int]] | None = None  # counter ranges [a, b) given up (newest last, bounded)
+    newest: int = -1  # the highest counter seen with a send vector and depths...
+    newest_vec: bytes = b""  # ...and that vector: what each cache holds at least gone below (`_floor`)
 
 
 class CausalOrder:
@@ -279,13 +290,16 @@ class CausalOrder:
     `extra=(instance, counter[, send vector [+ cache depths]])`); `arrange` releases each producer's items
     in counter order, holding items behind a gap until it is filled (recovery), a miss is reported for the
     producer (`give_up`), or a time limit passes. Items without a counter pass straight through; an older
-    counter (a duplicate from a history replay) passes through (the sequence check drops it).
+    counter (a duplicate from a history replay) passes through (the sequence check drops it), unless it is a
+    straggler that would land out of its context (`barriers`).
 
     * **Exact waits** (producers of this package: send vector and cache depths). What was released says,
       per stream, which messages came before the gap; the head item's vector says which preceded it; the
-      depths and the producer's first message seen say which of the missing ones its caches can still
-      hold. A gap is waited for up to `vector_hold` s while one of its messages can still be recovered, and
-      given up at once when none can (the sequence accounting reports them lost). Delivery order of
+      depths, the producer's first and newest messages seen and the fetches that returned something say
+      which of the missing ones its caches can still hold. A gap is waited for while one of its messages
+      can still be recovered: without limit while the link is down (`link`), else up to `cached_hold` s
+      from the later of its arrival and the link's return; it is given up at once when none can (the
+      sequence accounting reports them lost). Delivery order of
       history and live samples does not matter. A gap still open after `fetch_after` s is also asked of
       the caches directly (`take_fetches`: stream key and sequence range, every `refetch` s), because
       Zenoh's advanced subscriber silently drops a publisher's history that arrives after its first live
@@ -300,23 +314,29 @@ class CausalOrder:
 
     hold: longest wait for a gap (s). settle: buffering of a new producer (s). history_hold: longest wait
     for a gap among a new producer's first items (s). vector_hold: longest wait for a gap whose messages are
-    still coming or cached (s; default the producers' 30 s cache: what is not recovered by then is not).
+    still coming (s; default the producers' 30 s cache). cached_hold: longest wait for a gap the caches
+    still hold by the send vectors (s; the caches keep it up to their depth at the producer's rate: after a
+    router outage the routes to them take tens of seconds to come back on a loaded machine).
     source_of: the producer key of an item (default: its key without the last chunk, i.e.
     ``socnav/<fleet>/<robot>``). streams: stream names in send-vector order. resume: see above (called on
     the caller's thread; None: every producer is settled). max_held: most items held across producers
     (memory budget); beyond it the producers holding most give up their gaps. fetch_after, refetch: see
-    above (s).
+    above (s). barriers: streams whose messages change the context of what follows (task, episode): a
+    straggler of a gap given up that was sent before one of their messages already released is withheld
+    (`take_stale`) instead of being applied out of its context (it would land in the next episode).
     """
 
     def __init__(self, hold: float = 3.0, settle: float = 2.0, max_sources: int = 100_000,
                  source_of: Callable[[str], str] | None = None, history_hold: float = 6.0,
                  vector_hold: float = 30.0, streams: Sequence[str] = STREAMS,
                  resume: Callable[[str, bytes], Sequence[int] | None] | None = None,
-                 max_held: int = 300_000, fetch_after: float = 1.0, refetch: float = 5.0) -> None:
+                 max_held: int = 300_000, fetch_after: float = 1.0, refetch: float = 5.0,
+                 barriers: Sequence[str] = ("task", "episode"), cached_hold: float = 120.0) -> None:
         self.hold = hold
         self.settle = settle
         self.history_hold = max(history_hold, hold)
         self.vector_hold = vector_hold
+        self.cached_hold = cached_hold
         self.max_sources = max_sources
         self.max_held = max_held
         self.source_of = source_of or (lambda key: key.rsplit("/", 1)[0])
@@ -329,6 +349,10 @@ class CausalOrder:
         self._unpack = struct.Struct(f"<{len(streams)}I").unpack_from
         self._stream_index = {name: i for i, name in enumerate(streams)}
         self._sources: dict[str, _Source] = {}
+        self._barriers = tuple(self._stream_index[b] for b in barriers if b in self._stream_index)
+        self.stale: list[Any] = []  # stragglers withheld (`take_stale`)
+        self._down = False  # the subscriber is cut off from the bus (`link`)
+        self._up_at = float("-inf")  # when it was last reconnected
         self.held = 0
         self.gaps_given_up = 0
         self.gaps_gone = 0  # of those: given up at once, their messages no longer cached
@@ -355,8 +379,14 @@ class CausalOrder:
             assert st.buf is not None
             if len(order) == 3:  # a send vector: this stream has delivered up to this message
                 self._see(st, key, order[2])
+                if counter > st.newest:
+                    st.newest, st.newest_vec = counter, order[2]
             if st.next is not None and counter < st.next:
-                out.append(item)  # older than what was released: a duplicate (or a very late straggler)
+                # older than what was released: a duplicate, or a straggler of a gap given up (`_stale`)
+                if st.skipped is not None and self._stale(st, counter, item):
+                    self.stale.append(item)
+                else:
+                    out.append(item)
                 continue
             if counter == st.next and not st.buf:  # the next one with nothing held: released at once
                 st.next = counter + 1
@@ -407,7 +437,8 @@ class CausalOrder:
             head = min(st.buf)
             item = st.buf[head][0]
             if st.next is not None and head != st.next and self._cached(st, item):
-                self._want(src, st, item, now)
+                if not self._asking(st, now):
+                    self._want(src, st, item, now)
                 return out
             st.settled = now  # everything held now waits for no gap any more
             self._release(src, now, out)
@@ -416,14 +447,21 @@ class CausalOrder:
     def fetched(self, key: str, first: int, last: int, got: Collection[int], now: float) -> list[Any]:
         """A fetch of stream `key`'s messages `first`..`last` from the caches completed with `got` (own
         indices): what it did not return before the first one returned is gone from the cache (the
-        sequence accounting reports it); returns what that releases."""
+        sequence accounting reports it); returns what that releases. A fetch that returned nothing proves
+        nothing (the query may not have reached the publisher: an outage, routes not yet restored): what the
+        caches hold is then known only from the producer's newest send vector (`_floor`), and the gap waits
+        up to `cached_hold` s for recovery or the next fetch."""
         out: list[Any] = []
         src = self.source_of(key)
         st = self._sources.get(src)
         idx = self._stream_index.get(key[key.rfind("/") + 1:])
         if st is None or st.floor is None or idx is None:
             return out
-        gone_below = min(got) if got else last + 1
+        if st.pending:
+            st.pending -= 1
+        if not got:
+            return out
+        gone_below = min(got)
         if gone_below > st.floor[idx]:
             st.floor[idx] = gone_below
         if st.buf:
@@ -458,6 +496,8 @@ class CausalOrder:
             return out
         self._see(st, key, order[2])
         if st.buf:
+            if st.fetched > now - self.refetch + self.fetch_after:  # asked of the caches again soon
+                st.fetched = now - self.refetch + self.fetch_after
             self._release(src, now, out)
         return out
 
@@ -495,13 +535,30 @@ class CausalOrder:
         done[own] += 1
         return done
 
+    def _floor(self, st: _Source) -> list[int] | None:
+        """Per stream, the index below which the producer's cache certainly holds nothing any more: the
+        floor seen so far, raised by the newest send vector (a cache of depth d after s messages holds only
+        the last d). None: no depths."""
+        floor = st.floor
+        if floor is None:
+            return None
+        vec = st.newest_vec
+        n = self._streams
+        if len(vec) < 8 * n:
+            return floor
+        for t, (sent, depth) in enumerate(zip(self._unpack(vec), self._unpack(vec, 4 * n), strict=True)):
+            if depth and sent - depth > floor[t]:
+                floor[t] = sent - depth
+        return floor
+
     def _cached(self, st: _Source, item: Any) -> bool | None:
         """Whether a message missing before `item` (the head of the held items) can still come from the
         producer's caches (False: all are gone; None: unknown, no depths or no release point)."""
         order = item.extra
-        floor = st.floor
-        if floor is None or len(order) != 3 or len(order[2]) < 8 * self._streams:
+        if st.floor is None or len(order) != 3 or len(order[2]) < 8 * self._streams:
             return None
+        floor = self._floor(st)
+        assert floor is not None
         done = self._done(st)
         if done is None:
             return None
@@ -512,10 +569,15 @@ class CausalOrder:
                 return True if depth[t] else None  # no cache on that stream: nothing says they come
         return False
 
+    def _asking(self, st: _Source, now: float) -> bool:
+        """Whether an earlier fetch of the producer's gaps is still outstanding (its replies may still be
+        queued behind a backlog: asking again would only add to it), for at most `6 * refetch` s."""
+        return st.pending > 0 and now - st.fetched < 6 * self.refetch
+
     def _want(self, src: str, st: _Source, item: Any, now: float) -> None:
         """Ask for every message missing before the newest held item that the caches can still hold
         (`take_fetches`): per stream, from what was released up to its first held message."""
-        done, floor, buf = self._done(st), st.floor, st.buf
+        done, floor, buf = self._done(st), self._floor(st), st.buf
         if done is None or floor is None or not buf:
             return
         st.fetched = now
@@ -537,18 +599,70 @@ class CausalOrder:
             first = max(done[t], floor[t])
             if depth[t] and first < upto[t]:
                 self._fetches.append((f"{src}/{names[t]}", first, upto[t] - 1))
+                st.pending += 1
+
+    def link(self, up: bool, now: float) -> None:
+        """The subscriber lost (`up` False) or regained its connection to the bus at `now`. While it is down,
+        gaps the caches can still fill are not given up; when it returns, their `cached_hold` starts again
+        and they are asked of the caches `fetch_after` s later (`fetch_soon`)."""
+        if up and self._down:
+            self._up_at = now
+            self.fetch_soon(now)
+        self._down = not up
+
+    def fetch_soon(self, now: float) -> None:
+        """Ask again for every open gap `fetch_after` s from `now` (not `refetch` s after the last ask): e.g.
+        when the link comes back, because fetches asked while it was down could not reach the caches."""
+        at = now - self.refetch + self.fetch_after
+        for st in self._sources.values():
+            if st.fetched > at:
+                st.fetched = at
 
     def take_fetches(self) -> list[tuple[str, int, int]]:
         """Gaps to ask of the producers' caches now: (stream key, first, last own index, inclusive). The
-        caller queries ``<key>/@adv/pub/**?_sn=<first>..<last>`` (`fetch_selector`) and feeds the replies
-        in like samples; `arrange` puts them in place."""
+        caller queries ``<key>/@adv/pub/**?_sn=<first>..<last>`` (`fetch_selector`), feeds the replies in
+        like samples (`arrange` puts them in place), then reports each fetch's completion with `fetched`
+        (also one it did not send, with nothing returned): until then the producer is not asked again."""
         out = self._fetches
         if out:
             self._fetches = []
         return out
 
+    def _stale(self, st: _Source, counter: int, item: Any) -> bool:
+        """Whether `item` (counter below the release point) is a straggler of a gap given up that was sent
+        before a message of a `barriers` stream already released (e.g. a sample of an episode whose `end`
+        went ahead of it): applying it now would put it in the wrong context."""
+        skipped = st.skipped
+        assert skipped is not None
+        if not any(a <= counter < b for a, b in skipped):
+            return False  # a duplicate of something released: passes (the sequence check drops it)
+        order = item.extra
+        done = self._done(st)
+        if done is None or len(order) != 3 or len(order[2]) < 4 * self._streams:
+            return False
+        vec = self._unpack(order[2])
+        return any(vec[t] < done[t] for t in self._barriers)
+
+    def take_stale(self) -> list[Any]:
+        """Stragglers withheld since the last call (`barriers`): each missed its place for good; the caller
+        counts and reports them (their sequence numbers stay gaps, so the sequence accounting reports them
+        lost from their episode)."""
+        out = self.stale
+        if out:
+            self.stale = []
+        return out
+
     def _start_at(self, st: _Source, head: int) -> None:
         """Release from `head` on (settled, or a gap before it given up)."""
+        if st.next is not None and st.next < head:  # the gap given up: what fills it later is a straggler
+            skipped = st.skipped if st.skipped is not None else []
+            if skipped and skipped[-1][1] == st.next:
+                skipped[-1] = (skipped[-1][0], head)
+            else:
+                skipped.append((st.next, head))
+                if len(skipped) > _MAX_SKIPPED:
+                    del skipped[0]
+            st.skipped = skipped
         st.next = head
         st.last = None
         assert st.buf is not None
@@ -587,13 +701,17 @@ class CausalOrder:
                     wait = max(self.vector_hold, self.hold)  # a stream has not delivered that far: still coming
                 else:
                     wait = self.history_hold if arrived < st.since + self.settle else self.hold
-            elif cached:
-                wait = max(self.vector_hold, self.hold)  # its messages can still be recovered
+            elif cached:  # its messages can still be recovered: waited for while the link is down, and up to
+                if self._down:  # `cached_hold` s from their arrival or the link's return, whichever is later
+                    return
+                wait = max(self.cached_hold, self.hold)
+                arrived = max(arrived, self._up_at)
             else:
                 wait = 0.0  # none of them is cached any more
                 self.gaps_gone += 1
             if arrived > st.settled and now - arrived < wait:
-                if cached and now - arrived >= self.fetch_after and now - st.fetched >= self.refetch:
+                if cached and now - arrived >= self.fetch_after and now - st.fetched >= self.refetch and \
+                        not self._asking(st, now):
                     self._want(src, st, item, now)
                 return  # a gap behind a recent item: wait for the transport to recover it
             self.gaps_given_up += 1
@@ -638,11 +756,6 @@ class CausalOrder:
         """Items held now."""
         return self.held
 
-    def holding(self) -> dict[str, float]:
-        """Producers with items held now → the newest receive time among them (an item's `rx`, else its
-        arrival): the producer is sending, its items wait for a gap (e.g. recovery after an outage)."""
-        out: dict[str, float] = {}
-        for src, st in self._sources.items():
-            if st.buf:
-                out[src] = max(getattr(item, "rx", arrived) for item, arrived in st.buf.values())
-        return out
+    def holding(self) -> list[str]:
+        """Producers with items held now: their items wait for a gap (e.g. recovery after an outage)."""
+        return [src for src, st in self._sources.items() if st.buf]

@@ -249,17 +249,20 @@ class BusService:
         """
         return self.routing_callback({"": (kind, priority, order)})
 
-    def routing_callback(self, routes: Mapping[str, tuple[str, bool, bool]]) -> Callable[[Any], None]:
+    def routing_callback(self, routes: Mapping[str, tuple[str, bool, bool]], *,
+                         force: bool = False) -> Callable[[Any], None]:
         """One enqueue-only callback for samples of several kinds, chosen by the last chunk of their key.
 
         routes: leaf -> (kind, priority, order) as in `sample_callback`; the leaf "" matches every key
             (alone); samples whose leaf has no route are ignored.
+        force: queue past the capacity (never dropped): only for samples this service asked for itself in
+            a bounded amount (e.g. gap fetches from the producers' caches, budgeted by their caller).
         """
         from socnav_stream.bus.advanced import read_order
 
         put, monotonic, time_ns = self._inbox.put, time.monotonic, time.time_ns
-        table = {leaf: (kind, "priority" if pri else "bulk", self.on_full == "block" and not pri, order)
-                 for leaf, (kind, pri, order) in routes.items()}
+        table = {leaf: (kind, "priority" if pri else "bulk", self.on_full == "block" and not pri and not force,
+                        order) for leaf, (kind, pri, order) in routes.items()}
         anything = table.get("") if len(table) == 1 else None
 
         def on_sample(sample: Any) -> None:
@@ -270,7 +273,7 @@ class BusService:
             kind, queue, block, order = route
             item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(),
                            read_order(sample) if order else None)
-            if not put(item, queue, block=block):
+            if not put(item, queue, block=block, force=force):
                 self._count_drop(queue)
 
         return on_sample
@@ -287,11 +290,12 @@ class BusService:
     def subscribe_advanced(self, key_expr: str, kind: str = "sample", priority: bool = False, *,
                            callback: Callable[[Any], None] | None = None, miss_kind: str = "miss",
                            history: bool = True, history_age: float | None = 30.0,
+                           history_samples: int | None = None,
                            periodic_queries: float | None = None) -> None:
         """Subscribe with a `zenoh.ext` advanced subscriber (`bus.advanced`): missed samples are recovered
         from the publishers' caches (heartbeat, or `periodic_queries` s), late joiners get `history_age` s
-        of history; each unrecoverable miss becomes an `Inbound(miss_kind, publisher key, b"", extra=count)`
-        on the priority queue.
+        of history (at most `history_samples` per publisher); each unrecoverable miss becomes an
+        `Inbound(miss_kind, publisher key, b"", extra=count)` on the priority queue.
 
         key_expr: what to subscribe to. kind, priority: as in `subscribe` (ignored with `callback`).
         callback: an enqueue-only callback of yours instead (e.g. routing by key to several kinds).
@@ -305,6 +309,7 @@ class BusService:
 
         self.declare(declare_subscriber(self.session, key_expr, callback or self.sample_callback(kind, priority),
                                         on_miss=on_miss, history=history, history_age=history_age,
+                                        history_samples=history_samples,
                                         periodic_queries=periodic_queries))
 
     def queryable(self, key_expr: str, kind: str) -> None:
