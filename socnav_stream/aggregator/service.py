@@ -41,7 +41,6 @@ log = logging.getLogger("socnav.aggregator")
 BULK = frozenset(("robot", "humans", "objects"))
 PRIORITY = frozenset(("task", "env", "episode"))
 _KNOWN = 50_000
-STREAM_INDEX = {name: i for i, name in enumerate(keys.STREAMS)}  # send-vector positions
 _MAX_INSTANCES = 100_000  # producer instances remembered (as many sources as `CausalOrder` keeps)
 
 
@@ -340,7 +339,7 @@ class AggregatorService(BusService):
             last = min(last, first + budget - 1)
             budget -= last - first + 1
             got: set[int] = set()
-            idx = STREAM_INDEX.get(key[key.rfind("/") + 1:], 0)
+            idx = keys.STREAM_INDEX.get(key[key.rfind("/") + 1:], 0)
 
             def on_sample(sample: Any, got: set[int] = got, idx: int = idx) -> None:  # Zenoh thread: enqueue only
                 order = read_order(sample)

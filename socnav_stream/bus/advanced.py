@@ -414,7 +414,7 @@ class CausalOrder:
         if len(vec) >= 8 * n:  # cache depths: what the caches held when this producer was first seen
             sent = list(self._unpack(vec))
             depth = self._unpack(vec, 4 * n)
-            own = self._stream_index.get(key[key.rfind("/") + 1:])
+            own = self._index(key)
             if own is not None:
                 sent[own] += 1
             st.floor = [s - d for s, d in zip(sent, depth, strict=True)]
@@ -454,7 +454,7 @@ class CausalOrder:
         out: list[Any] = []
         src = self.source_of(key)
         st = self._sources.get(src)
-        idx = self._stream_index.get(key[key.rfind("/") + 1:])
+        idx = self._index(key)
         if st is None or st.floor is None or idx is None:
             return out
         if st.pending:
@@ -496,14 +496,17 @@ class CausalOrder:
             return out
         self._see(st, key, order[2])
         if st.buf:
-            if st.fetched > now - self.refetch + self.fetch_after:  # asked of the caches again soon
-                st.fetched = now - self.refetch + self.fetch_after
+            self._ask_soon(st, now)  # asked of the caches again soon
             self._release(src, now, out)
         return out
 
+    def _index(self, key: str) -> int | None:
+        """The send-vector position of the stream `key` is on (its last chunk; None: not a stream)."""
+        return self._stream_index.get(key[key.rfind("/") + 1:])
+
     def _see(self, st: _Source, key: str, vec: bytes) -> None:
         """Note that `key`'s stream delivered (or lost) the message with send vector `vec`."""
-        idx = self._stream_index.get(key[key.rfind("/") + 1:])
+        idx = self._index(key)
         if idx is not None and 4 * idx + 4 <= len(vec):
             known = st.known
             if known is None:
@@ -529,7 +532,7 @@ class CausalOrder:
         if len(order) != 3 or len(order[2]) < 4 * self._streams:
             return None
         done = list(self._unpack(order[2]))
-        own = self._stream_index.get(last.key[last.key.rfind("/") + 1:])
+        own = self._index(last.key)
         if own is None:
             return None
         done[own] += 1
@@ -581,14 +584,14 @@ class CausalOrder:
         if done is None or floor is None or not buf:
             return
         st.fetched = now
-        n, names, index, unpack = self._streams, self._names, self._stream_index, self._unpack
+        n, names, unpack = self._streams, self._names, self._unpack
         top = buf[max(buf)][0]
         upto = list(unpack(top.extra[2]))  # per stream: messages sent before the newest held item...
-        own = index.get(top.key[top.key.rfind("/") + 1:])
+        own = self._index(top.key)
         if own is not None:
             upto[own] += 1  # ...and the newest itself
         for held, _arrived in buf.values():  # a stream's first held message ends its missing range
-            t = index.get(held.key[held.key.rfind("/") + 1:])
+            t = self._index(held.key)
             order = held.extra
             if t is not None and len(order) == 3 and len(order[2]) >= 4 * n:
                 i = int.from_bytes(order[2][4 * t:4 * t + 4], "little")
@@ -613,10 +616,14 @@ class CausalOrder:
     def fetch_soon(self, now: float) -> None:
         """Ask again for every open gap `fetch_after` s from `now` (not `refetch` s after the last ask): e.g.
         when the link comes back, because fetches asked while it was down could not reach the caches."""
-        at = now - self.refetch + self.fetch_after
         for st in self._sources.values():
-            if st.fetched > at:
-                st.fetched = at
+            self._ask_soon(st, now)
+
+    def _ask_soon(self, st: _Source, now: float) -> None:
+        """Let the producer's open gaps be asked of the caches `fetch_after` s from `now` at the latest."""
+        at = now - self.refetch + self.fetch_after
+        if st.fetched > at:
+            st.fetched = at
 
     def take_fetches(self) -> list[tuple[str, int, int]]:
         """Gaps to ask of the producers' caches now: (stream key, first, last own index, inclusive). The

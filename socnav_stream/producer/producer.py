@@ -52,7 +52,6 @@ from socnav_stream.wire.messages import (
 
 PersonLike = PersonMsg | dict[str, Any] | Sequence[float]
 _BULK = frozenset(("robot", "humans", "objects"))
-_STREAM_INDEX = {name: i for i, name in enumerate(keys.STREAMS)}  # send-vector positions
 
 
 def _person(p: PersonLike) -> PersonMsg:
@@ -151,7 +150,7 @@ class Producer:
             self._order += 1
             sent = self._sent
             attachment = order_attachment(self._instance, order, sent, self._depths)
-            sent[_STREAM_INDEX[stream]] += 1
+            sent[keys.STREAM_INDEX[stream]] += 1
             self._pubs[stream].put(payload, attachment=attachment)
 
     def publish_raw(self, stream: str, payload: bytes) -> None:

@@ -27,6 +27,8 @@ from socnav_stream.errors import InvalidId
 
 ROOT = "socnav"
 STREAMS = ("robot", "humans", "objects", "task", "env", "episode")
+STREAM_INDEX = {name: i for i, name in enumerate(STREAMS)}
+"""Each stream's position in a producer's send vector (`bus.advanced.order_attachment`)."""
 ROLES = ("robot", "aggregator", "worker", "exporter")
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 RESERVED = frozenset({"alive", "@svc", "episodes", "errors", "scores", "rejected"})
