@@ -239,8 +239,11 @@ def main() -> int:
                      f"{elapsed:.0f}"))
         if extra["early"]:
             print(f"  {label}: closed early: {extra['reasons']}")
-        for line in rep.problems[:10]:
+        silent = [p for p in rep.problems if "reported lost" in p]  # per robot: what went silently first
+        for line in (silent + [p for p in rep.problems if p not in silent])[:20]:
             print(f"  {label}: {line}")
+        if len(rep.problems) > 20:
+            print(f"  {label}: ... {len(rep.problems) - 20} more")
     print(f"{args.robots} robots at 20 Hz (robot + humans), 40-sample episodes, aggregator options "
           f"{args.aggregator_arg or 'default'}")
     print(table(("scenario", "sent", "archived", "lost (reported)", "lost (silent)", "episodes", "episodes lost",

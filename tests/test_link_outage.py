@@ -225,3 +225,19 @@ def test_router_kill9_longer_than_idle_timeout_and_lost_grace_loses_nothing(tmp_
     assert {c.reason for c in got} == {"goal reached"}, [(c.episode, c.reason) for c in got]
     assert rep.lost_silent == 0 and rep.lost_reported == 0 and rep.archived == rep.sent, rep.problems
     assert (rep.episodes_lost, rep.split, rep.merged, rep.renamed) == (0, 0, 0, 0), rep.problems
+
+
+def test_no_timeout_fires_while_a_stopping_service_drains_its_queues(tmp_path):
+    """On stop the subscriptions go first and the queues drain: nothing new can arrive, so every robot
+    would look idle. A drain that takes longer than the idle timeout (a SIGTERM under load took 35 s)
+    closed episodes early and dropped the rest of their samples; timeouts now wait for the next run."""
+    svc = AggregatorService(None, tmp_path, rules=Rules(flush_interval=0.0, idle_timeout=5.0), ident="agg-stop")
+    svc.core.publish = sink = CollectingSink()
+    svc.core.clock = Clock(start=0.0, wall=NOW)
+    open_with_samples(svc.core, "r1", 5)
+    svc._stopping.set()  # what `stop()` sets once the subscriptions are undeclared
+    svc.tick(60.0)
+    assert closed(sink) == {} and svc.core.robots[(F, "r1")].episode is not None
+    svc._stopping.clear()
+    svc.tick(61.0)
+    assert {r: c.reason for r, c in closed(sink).items()} == {"r1": "idle-timeout"}

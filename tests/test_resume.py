@@ -374,3 +374,89 @@ def test_an_empty_journal_left_by_a_kill_during_its_claim_is_removed_and_its_id_
     put(b, "episode", {"t": NOW + 1, "action": "end", "reason": "arrived", "seq": 1})
     (ep,) = closed(sink)
     assert ep.episode == "run-7" and ep.frames == 3
+
+
+def test_after_a_restart_the_idle_grace_counts_from_the_subscription_and_an_unheard_robot_gets_the_outage_grace(
+        tmp_path):
+    """`Aggregator.listening` (called once the samples are subscribed, after `start`): Zenoh holds each
+    stream's live samples until its history query is over, so a resumed episode without a robot sample
+    since then is not idle before `Rules.outage_grace`; one heard from again times out as usual, from
+    `RESUME_GRACE` after the subscription."""
+    from socnav_stream.aggregator.core import RESUME_GRACE
+
+    for robot in ("r1", "r2"):
+        agg, _, _ = open_run(tmp_path, robot=robot, eid=f"{robot}-run")
+        agg.suspend()
+    b, sink, clock = make(tmp_path, idle_timeout=5.0, outage_grace=30.0)
+    b.start()
+    clock.advance(20.0)  # a slow start: the grace counts from the subscription, not from here
+    b.listening()
+    clock.advance(0.5)
+    put(b, "robot", rs(NOW + 0.5, 5), robot="r2")
+    clock.advance(RESUME_GRACE + 5.0 + 0.5)
+    b.tick()
+    assert {c.robot for c in closed(sink)} == {"r2"}  # heard from, then silent past the idle timeout
+    clock.advance(30.0 - RESUME_GRACE - 6.0 - 1.0)
+    b.tick()
+    assert {c.robot for c in closed(sink)} == {"r2"}  # r1 not heard from since: within the outage grace
+    clock.advance(2.0)
+    b.tick()
+    assert {c.robot for c in closed(sink)} == {"r1", "r2"}
+    assert {c.reason for c in closed(sink)} == {"idle-timeout"}
+
+
+def test_listening_after_a_first_start_changes_nothing(tmp_path):
+    b, _sink, _clock = make(tmp_path, idle_timeout=5.0)
+    b.start()
+    b.listening()
+    assert b.machine.quiet_until == float("-inf") and b.machine.reconnected_at == float("-inf")
+
+
+def test_the_handled_points_are_what_a_restarted_aggregator_may_drop_from_the_replayed_history(tmp_path):
+    """`Aggregator.handled_points`: per stream key, the producer instance and the index below which its
+    messages are handled: up to the first gap not yet reported for a resumed episode (the replay may fill
+    it), else the last number + 1; a robot without an open episode from its `.seq.json`."""
+    agg, _sink, _ = make(tmp_path)
+    agg.producer_seen(keys.stream(F, R, "env"), b"\x07" * 8, 0)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "run-1", "seq": 0})
+    for k in (0, 1, 4, 5):  # 2 and 3 missing, not reported yet
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    agg.suspend()
+    b, _sink2, _ = make(tmp_path)
+    b.start()
+    points = b.handled_points()
+    assert points == {keys.stream(F, R, "robot"): (b"\x07" * 8, 2), keys.stream(F, R, "task"): (b"\x07" * 8, 1),
+                      keys.stream(F, R, "episode"): (b"\x07" * 8, 1)}
+    _first_run(tmp_path / "closed", robot_samples=5)
+    c, _sink3, _ = make(tmp_path / "closed")
+    c.start()
+    assert c.handled_points() == {keys.stream(F, R, "robot"): (b"\x01" * 8, 5),
+                                  keys.stream(F, R, "task"): (b"\x01" * 8, 1),
+                                  keys.stream(F, R, "episode"): (b"\x01" * 8, 2)}
+
+
+def test_a_restart_reads_only_each_robot_s_newest_closed_episode(tmp_path, monkeypatch):
+    """`recovery.recent_ends` reads one episode per robot (the newest), not every recent one: on a
+    busy archive that took 108 s of a restart."""
+    import os
+
+    from socnav_stream.aggregator import recovery
+
+    agg, sink, _ = make(tmp_path)
+    for n in range(3):
+        put(agg, "task", {"t": NOW + n, "task_id": f"t{n}", "x": 4.0, "y": 0.0, "seq": n})
+        put(agg, "episode", {"t": NOW + n, "action": "start", "episode": f"run-{n}", "seq": 2 * n})
+        for k in range(3):
+            put(agg, "robot", rs(NOW + n + 0.1 * k, 3 * n + k))
+        put(agg, "episode", {"t": NOW + n + 0.5, "action": "end", "reason": "arrived", "seq": 2 * n + 1})
+    assert len(closed(sink)) == 3
+    for ep, age in zip(closed(sink), (30, 20, 10), strict=True):
+        os.utime(ep.archive.mcap, (NOW - age, NOW - age))
+    reads: list[str] = []
+    real = recovery.read_episode
+    monkeypatch.setattr(recovery, "read_episode", lambda path: reads.append(str(path)) or real(path))
+    ends = recovery.recent_ends(Layout(tmp_path), 120.0, NOW)
+    assert len(reads) == 1 and reads[0].endswith("run-2.mcap")
+    end = ends[(F, R)]
+    assert end.last_seq == {"task": 2, "episode": 5, "robot": 8} and end.t_end == NOW + 2.2

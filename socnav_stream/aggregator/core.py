@@ -163,6 +163,7 @@ class Aggregator:
         self._last_sweep = float("-inf")
         self._archived_until: dict[tuple[str, str], float] = {}  # see start(): no episode archived twice
         self._guard_until = float("-inf")
+        self._restarted = False  # `start` found a previous run's episodes (see `listening`)
         self._keys: dict[str, tuple[str, str, str, tuple[str, str]]] = {}  # see handle_sample
         self.provisional = ProvisionalFeed(publish, provisional_interval, source, clock.time)
 
@@ -745,11 +746,14 @@ class Aggregator:
             log.info("transport back: idle and robot-lost timers restart now")
         self.machine.link_up(iter(list(self.robots.values())), self.clock.monotonic() if now is None else now)
 
-    def tick(self, now: float | None = None) -> None:
+    def tick(self, now: float | None = None, *, timeouts: bool = True) -> None:
         """Timeouts at processing position `now` (receive clock), flushing, gap reports, re-announcements.
 
         now: the processing position: the current monotonic time when the input is caught up, else the
         receive time of the last item processed (so a lagging queue never closes live episodes).
+        timeouts: False while the service drains its queues on a stop (nothing new can arrive: every robot
+        would look idle, and a gap could still be filled by the next run from the caches): no idle,
+        robot-lost or gap timeout, no eviction.
         """
         now = self.clock.monotonic() if now is None else now
         for ep in list(self._writers.values()):
@@ -760,14 +764,15 @@ class Aggregator:
         self.provisional.sweep(ep.builder for ep in list(self._writers.values()))
         if self._archived_until and self.clock.monotonic() > self._guard_until:
             self._archived_until = {}
-        self.machine.expire(iter(list(self.robots.values())), now)
-        self._expire_gaps(now)
-        if self.robots and len(self.robots) > self.rules.max_robots // 2:
-            self._evict(now)
-        elif self.robots:
-            first = next(iter(self.robots.values()))
-            if now - first.last_rx >= self.rules.robot_evict_after:
+        if timeouts:
+            self.machine.expire(iter(list(self.robots.values())), now)
+            self._expire_gaps(now)
+            if self.robots and len(self.robots) > self.rules.max_robots // 2:
                 self._evict(now)
+            elif self.robots:
+                first = next(iter(self.robots.values()))
+                if now - first.last_rx >= self.rules.robot_evict_after:
+                    self._evict(now)
         self._summaries(self.clock.monotonic())
         self._reannounce(self.clock.monotonic())
 
@@ -843,13 +848,58 @@ class Aggregator:
                 if stream not in state.seq:
                     state.seq[stream] = StreamSeq(last=last, last_t=end.last_t.get(stream, float("-inf")))
         self._guard_until = now + HISTORY_GUARD
-        if resumed or self._archived_until:  # a restart (not a first start): recovered backlogs replay
+        self._restarted = bool(resumed or self._archived_until)
+        if self._restarted:  # a restart (not a first start): recovered backlogs replay
             self.machine.quiet_until = now + RESUME_GRACE
         for ref in recovery.unscored(self.layout, self.scores):
             if fleets is not None and ref.fleet not in fleets:
                 continue
             self.pending.setdefault((ref.fleet, ref.robot, ref.episode), _Pending(ref, None, now, 0.0))
         return resumed
+
+    def listening(self, now: float | None = None) -> None:
+        """The samples are subscribed (after `start`): after a restart, idle timeouts count from
+        `RESUME_GRACE` s after `now`, and an open episode without a robot sample since `now` gets
+        `Rules.outage_grace` s instead of the idle timeout. Zenoh holds each stream's live samples until the
+        subscription's history query of that stream is over (up to its 10 s query timeout, longer when the
+        queue lags), and the recovered backlogs replay."""
+        if not self._restarted:
+            return
+        now = self.clock.monotonic() if now is None else now
+        self.machine.quiet_until = max(self.machine.quiet_until, now + RESUME_GRACE)
+        self.machine.reconnected_at = max(self.machine.reconnected_at, now)
+
+    def handled_points(self) -> dict[str, tuple[bytes, int]]:
+        """Stream key (``socnav/<fleet>/<robot>/<stream>``) → (producer instance, index): the messages of
+        that instance's stream below the index are handled already (archived, or reported lost) by this
+        archive, from the resumed episodes and the robots' sequence records. Zenoh's history for a
+        restarted aggregator replays whole caches (up to ~150,000 messages at 50 robots), nearly all of them
+        handled: the service drops those on arrival instead of queueing them (`AggregatorService`).
+        A stream with gaps not yet reported is handled only up to its first gap (the replay may fill it)."""
+        out: dict[str, tuple[bytes, int]] = {}
+        for (fleet, robot), state in list(self.robots.items()):
+            streams: dict[str, int] = {}
+            inst = state.instance
+            if state.episode is not None and inst is not None and state.seq:
+                for stream, tracker in state.seq.items():
+                    if tracker.last is not None:
+                        streams[stream] = min([tracker.last + 1] + [g.first for g in tracker.gaps])
+            else:
+                saved = self._load_seq(fleet, robot)
+                if saved is None or not saved["instance"]:
+                    continue
+                inst = saved["instance"]
+                streams = {stream: last + 1 for stream, (last, _t) in saved["streams"].items()}
+            try:
+                raw = bytes.fromhex(inst or "")
+            except ValueError:
+                continue
+            if len(raw) != 8:
+                continue
+            for stream, point in streams.items():
+                if point > 0:
+                    out[keys.stream(fleet, robot, stream)] = (raw, point)
+        return out
 
     def _report_resume(self, what: str, reason: str) -> None:
         rec = ErrorRecord(key=what, kind="internal", reason=reason, received_at=self.clock.time(), source=self.source)

@@ -116,7 +116,8 @@ class EpisodeMachine:
         self.rules = host.rules
         self.link_down_at: float | None = None  # when this aggregator lost its last transport (see `expire`)
         self.quiet_until = float("-inf")  # idle timeouts count from here at the earliest (`Aggregator.start`)
-        self.reconnected_at = float("-inf")  # when the transport last came back (`link_up`)
+        self.reconnected_at = float("-inf")  # when the transport last came back (`link_up`) or the samples
+        # were subscribed after a restart (`Aggregator.listening`)
 
     # ------------------------------------------------------------------ samples
 
@@ -301,13 +302,17 @@ class EpisodeMachine:
             ep = state.episode
             if ep is None:
                 continue
-            last = max(ep.last_robot_rx if ep.last_robot_rx is not None else ep.opened_rx, self.quiet_until)
+            heard = ep.last_robot_rx
+            last = max(heard if heard is not None else ep.opened_rx, self.quiet_until)
             if state.lost_at is not None and now - state.lost_at >= self.rules.lost_grace:
                 state.lost_at = None
                 self.close(state, "robot-lost")
             elif now - last > self.rules.idle_timeout:
-                if last <= self.reconnected_at and now - self.reconnected_at < self.rules.outage_grace:
-                    continue  # not heard from since the transport came back: its routes may not be back yet
+                if (heard is None or heard <= self.reconnected_at) and \
+                        now - self.reconnected_at < self.rules.outage_grace:
+                    # no robot sample since the transport came back or this aggregator (re)subscribed: its
+                    # routes, or Zenoh's history query of its stream, may not be done yet
+                    continue
                 self.close(state, "idle-timeout")
 
 

@@ -287,22 +287,31 @@ class RecentEnd:
 
 
 def recent_ends(layout: Layout, max_age: float, now: float | None = None) -> dict[tuple[str, str], RecentEnd]:
-    """(fleet, robot) → `RecentEnd` of its episodes closed within `max_age` s (file time): what a restarted
-    aggregator must not archive again when the producers' caches replay their history."""
+    """(fleet, robot) → `RecentEnd` of its newest episode closed within `max_age` s (file time): what a
+    restarted aggregator must not archive again when the producers' caches replay their history.
+
+    Only each robot's newest closed episode is read (its numbers and times are the highest: a robot's
+    episodes follow one another); reading every recent episode took 108 s of a restart at 50 robots."""
     now = time.time() if now is None else now
-    out: dict[tuple[str, str], RecentEnd] = {}
+    newest: dict[tuple[str, str], tuple[float, EpisodeRef]] = {}
     for ref in layout.iter_closed():
-        path = layout.mcap_path(ref)
         try:
-            if now - path.stat().st_mtime > max_age:
-                continue
-            read = read_episode(path)
+            mtime = layout.mcap_path(ref).stat().st_mtime
+        except OSError:
+            continue
+        key = (ref.fleet, ref.robot)
+        if now - mtime <= max_age and (key not in newest or mtime > newest[key][0]):
+            newest[key] = (mtime, ref)
+    out: dict[tuple[str, str], RecentEnd] = {}
+    for key, (_mtime, ref) in newest.items():
+        try:
+            read = read_episode(layout.mcap_path(ref))
         except (OSError, ArchiveError):
             continue
-        end = out.setdefault((ref.fleet, ref.robot), RecentEnd())
+        end = out[key] = RecentEnd()
         frames = (read.trajectory or {}).get("sequence") or []
         if frames:
-            end.t_end = max(end.t_end, float(frames[-1]["timestamp"]))
+            end.t_end = float(frames[-1]["timestamp"])
         for s, msg in decoded_samples(read):
             seq = getattr(msg, "seq", None)
             if seq is not None and seq >= end.last_seq.get(s.stream, -1):

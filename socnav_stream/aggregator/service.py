@@ -165,25 +165,15 @@ class AggregatorService(BusService):
     # ------------------------------------------------------------------ declarations
 
     def on_start(self) -> None:
-        """Subscribe (scores before anything is announced), then resume the previous run's episodes."""
-        scores = self.sample_callback("score", priority=True)
-        # enqueue only: the leaf decides the kind and the queue
-        routes = {**dict.fromkeys(BULK, ("sample", False, True)), **dict.fromkeys(PRIORITY, ("control", True, True)),
-                  "score": ("score", True, False)}
-        route = self.routing_callback(routes)
-        # the samples fetched from the producers' caches (`_fetch_gaps`): never dropped, the fetch budget bounds them
-        self._route = self.routing_callback(routes, force=True)
+        """Subscribe to scores, resume the previous run's episodes, then subscribe to the samples.
 
+        Scores come first (nothing is announced before). The resume comes before the sample subscription so
+        that the history Zenoh replays to a restarted aggregator is checked against what this archive has
+        handled already (`Aggregator.handled_points`) and dropped on arrival instead of filling the queues,
+        and so that the idle grace after a restart counts from the subscription (`Aggregator.listening`)."""
+        scores = self.sample_callback("score", priority=True)
         for kx in self.key_exprs:
-            fleet = _fleet_of(kx)
-            self.declare(self.session.declare_subscriber(f"{keys.ROOT}/{fleet}/*/episodes/*/score", scores))
-            # zenoh.ext advanced subscriber: misses recovered from the producers' caches, history for a late
-            # or restarted aggregator, unrecoverable misses as "miss" items (bus/advanced.py)
-            self.subscribe_advanced(kx, callback=route, history_age=self.history_age,
-                                    history_samples=self.history_samples)
-            self.queryable(f"{keys.ROOT}/{fleet}/*/episodes/*/trajectory", "query")
-        self.watch_liveliness(keys.alive("robot", "**"))
-        self.watch_link()  # no transport at all (router down): timeouts wait, the caches recover the gap
+            self.declare(self.session.declare_subscriber(f"{keys.ROOT}/{_fleet_of(kx)}/*/episodes/*/score", scores))
         self.closer.start()
         if self.catalogue is not None:
             self.catalogue.start()
@@ -191,6 +181,22 @@ class AggregatorService(BusService):
         resumed = self.core.start(None if "*" in fleets else fleets)
         if resumed:
             log.info("resumed %d open episode(s): %s", len(resumed), ", ".join(resumed[:10]))
+        handled = self.core.handled_points()
+        # enqueue only: the leaf decides the kind and the queue
+        routes = {**dict.fromkeys(BULK, ("sample", False, True)), **dict.fromkeys(PRIORITY, ("control", True, True)),
+                  "score": ("score", True, False)}
+        route = self.routing_callback(routes, handled=handled)
+        # the samples fetched from the producers' caches (`_fetch_gaps`): never dropped, the fetch budget bounds them
+        self._route = self.routing_callback(routes, force=True, handled=handled)
+        for kx in self.key_exprs:
+            # zenoh.ext advanced subscriber: misses recovered from the producers' caches, history for a late
+            # or restarted aggregator, unrecoverable misses as "miss" items (bus/advanced.py)
+            self.subscribe_advanced(kx, callback=route, history_age=self.history_age,
+                                    history_samples=self.history_samples)
+            self.queryable(f"{keys.ROOT}/{_fleet_of(kx)}/*/episodes/*/trajectory", "query")
+        self.core.listening()
+        self.watch_liveliness(keys.alive("robot", "**"))
+        self.watch_link()  # no transport at all (router down): timeouts wait, the caches recover the gap
         self._fetcher = threading.Thread(target=self._fetch_loop, name=f"socnav-{self.ident}-latched", daemon=True)
         self._fetcher.start()
         for kx in self.key_exprs:
@@ -501,7 +507,8 @@ class AggregatorService(BusService):
                     if len(parts) == 3:
                         self.core.robot_waiting(parts[1], parts[2], now)
         caught_up = self.queue_depth("bulk") == 0 and not self._held
-        self.core.tick(now if caught_up else min(now, self._bulk_pos))
+        # stopping: the subscriptions are gone and the queues drain, so every robot would look idle
+        self.core.tick(now if caught_up else min(now, self._bulk_pos), timeouts=not self.stopping)
 
     def status(self) -> ServiceStatus:
         """Queue depths, open episodes and every counter (exported to Prometheus)."""
@@ -522,6 +529,7 @@ class AggregatorService(BusService):
         counters["order_resumed"] = order.resumed
         counters["order_overflows"] = order.overflows
         counters["gap_fetched"] = self.fetched
+        counters["history_skipped"] = self.history_skipped
         return ServiceStatus(role="aggregator", id=self.ident, t=time.time(), queue_depth=self.queue_depth(),
                              queue_capacity=self.queue_capacity(), open_episodes=self.core.open_episodes(),
                              counters=counters, lag_s=lag, keys=self.status_keys)

@@ -235,6 +235,7 @@ class BusService:
         self._stopped = False
         self._throttle = _Throttle()
         self._dropped_reported = 0
+        self.history_skipped = 0  # replayed messages handled already, dropped unqueued (`routing_callback`)
         self._dropped_report_at = 0.0
 
     # ------------------------------------------------------------------ declarations (call from on_start)
@@ -249,14 +250,18 @@ class BusService:
         """
         return self.routing_callback({"": (kind, priority, order)})
 
-    def routing_callback(self, routes: Mapping[str, tuple[str, bool, bool]], *,
-                         force: bool = False) -> Callable[[Any], None]:
+    def routing_callback(self, routes: Mapping[str, tuple[str, bool, bool]], *, force: bool = False,
+                         handled: Mapping[str, tuple[bytes, int]] | None = None) -> Callable[[Any], None]:
         """One enqueue-only callback for samples of several kinds, chosen by the last chunk of their key.
 
         routes: leaf -> (kind, priority, order) as in `sample_callback`; the leaf "" matches every key
             (alone); samples whose leaf has no route are ignored.
         force: queue past the capacity (never dropped): only for samples this service asked for itself in
             a bounded amount (e.g. gap fetches from the producers' caches, budgeted by their caller).
+        handled: stream key -> (producer instance, index): that instance's messages on that key whose own
+            index in its send vector (`bus.advanced.order_attachment`) is below the index are handled
+            already and dropped here, unqueued (counted in `history_skipped`): a restarted service's history
+            replay of the producers' caches. Only routes with order.
         """
         from socnav_stream.bus.advanced import read_order
 
@@ -264,15 +269,22 @@ class BusService:
         table = {leaf: (kind, "priority" if pri else "bulk", self.on_full == "block" and not pri and not force,
                         order) for leaf, (kind, pri, order) in routes.items()}
         anything = table.get("") if len(table) == 1 else None
+        index, from_bytes = keys.STREAM_INDEX, int.from_bytes
 
         def on_sample(sample: Any) -> None:
             key = str(sample.key_expr)
-            route = anything or table.get(key[key.rfind("/") + 1:])
+            leaf = key[key.rfind("/") + 1:]
+            route = anything or table.get(leaf)
             if route is None:
                 return
             kind, queue, block, order = route
-            item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(),
-                           read_order(sample) if order else None)
+            extra = read_order(sample) if order else None
+            if handled and extra is not None and len(extra) == 3 and (h := handled.get(key)) is not None \
+                    and h[0] == extra[0] and (i := index.get(leaf)) is not None and 4 * i + 4 <= len(extra[2]) \
+                    and from_bytes(extra[2][4 * i:4 * i + 4], "little") < h[1]:
+                self.history_skipped += 1
+                return
+            item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(), extra)
             if not put(item, queue, block=block, force=force):
                 self._count_drop(queue)
 
@@ -478,6 +490,11 @@ class BusService:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    @property
+    def stopping(self) -> bool:
+        """True once `stop()` has begun: the subscriptions are undeclared and the queues drain."""
+        return self._stopping.is_set()
 
     @property
     def running(self) -> bool:
