@@ -460,3 +460,28 @@ def test_a_restart_reads_only_each_robot_s_newest_closed_episode(tmp_path, monke
     assert len(reads) == 1 and reads[0].endswith("run-2.mcap")
     end = ends[(F, R)]
     assert end.last_seq == {"task": 2, "episode": 5, "robot": 8} and end.t_end == NOW + 2.2
+
+
+def test_the_chaos_ledger_counts_the_samples_of_a_refused_short_episode_as_reported(tmp_path):
+    """`producer.scripted.check_archive`: an episode closed with fewer than `min_frames` frames is refused
+    (its `.rejected` record names the reason and counts the samples it held, and the losses reported into
+    it); those samples are reported, not silent."""
+    from types import SimpleNamespace
+
+    from socnav_stream.producer.scripted import Planned, check_archive
+
+    agg, sink, _ = make(tmp_path)
+    put(agg, "task", {"t": NOW, "task_id": "t1", "x": 4.0, "y": 0.0, "seq": 0})
+    put(agg, "episode", {"t": NOW, "action": "start", "episode": "e0", "seq": 0})
+    for k in (0, 1):
+        put(agg, "robot", rs(NOW + 0.1 * k, k))
+    put(agg, "episode", {"t": NOW + 0.2, "action": "end", "reason": "arrived", "seq": 1})
+    put(agg, "episode", {"t": NOW + 0.2, "action": "start", "episode": "e1", "seq": 2})
+    put(agg, "robot", rs(NOW + 0.5, 5))  # 2..4 never arrive: e1 closes with one frame
+    put(agg, "episode", {"t": NOW + 0.6, "action": "end", "reason": "arrived", "seq": 3})
+    assert [c.episode for c in closed(sink)] == ["e0"]
+    ledger = SimpleNamespace(episodes=[
+        Planned(R, "e0", [round(NOW + 0.1 * k, 6) for k in (0, 1)], ended=True),
+        Planned(R, "e1", [round(NOW + 0.1 * k, 6) for k in (2, 3, 4, 5)], ended=True)])
+    rep = check_archive(tmp_path, F, [ledger], [])
+    assert (rep.sent, rep.archived, rep.lost_reported, rep.lost_silent) == (6, 2, 4, 0), rep.problems

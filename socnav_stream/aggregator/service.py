@@ -222,6 +222,7 @@ class AggregatorService(BusService):
             self.core.shutdown("shutdown")
         else:
             self.core.suspend()
+        self.core.counters["history_skipped"] = self.history_skipped
         log.info("stopped; counters: %s", ", ".join(f"{k}={v}" for k, v in sorted(self.core.counters.items()) if v))
         self.closer.stop()  # every committed close finished (final .mcap) before exit
         if self.catalogue is not None:

@@ -173,7 +173,8 @@ def _archived(root: Path, fleet: str) -> list[tuple[str, str, list[float], int]]
 
 
 def _rejected_lost(root: Path, fleet: str) -> Counter[str]:
-    """Robot samples reported lost into episodes that were not archived (too few frames), per robot."""
+    """Robot samples of episodes that were not archived (too few frames), per robot: those reported lost
+    into them, and those they held (the record counts them, with the reason the episode was refused)."""
     lost: Counter[str] = Counter()
     for ref, path in Layout(root).iter_rejected():
         if ref.fleet != fleet:
@@ -184,6 +185,7 @@ def _rejected_lost(root: Path, fleet: str) -> Counter[str]:
             continue
         streams = record.get("lost_streams") or {}
         lost[ref.robot] += int(streams.get("robot", 0) if streams else record.get("lost_samples", 0) or 0)
+        lost[ref.robot] += int((record.get("samples") or {}).get("robot", 0) or 0)
     return lost
 
 
