@@ -635,7 +635,7 @@ def main() -> int:
     names = [f"r{i:02d}" for i in range(ROBOTS)]
     if args.publisher_cost:
         with tempfile.TemporaryDirectory(prefix="socnav-ingest-") as root:
-            publisher_cost(session, endpoint, names, duration, Path(root))
+            publisher_cost(session, endpoint, names, duration, Path(root), rounds=max(2, args.rounds))
         session.close()
         print(f"total wall time {time.perf_counter() - start:.1f} s")
         return 0
