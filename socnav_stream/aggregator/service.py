@@ -30,7 +30,7 @@ from typing import Any
 
 from socnav_stream.aggregator.assembly import Rules
 from socnav_stream.aggregator.core import Aggregator
-from socnav_stream.bus.advanced import CausalOrder, fetch_cached, is_zenoh_session, read_order
+from socnav_stream.bus.advanced import CausalOrder, fetch_cached, is_zenoh_session, own_index, read_order
 from socnav_stream.bus.service import BusService, Inbound, Request
 from socnav_stream.catalogue.sink import CatalogueSink
 from socnav_stream.errors import BusError
@@ -349,12 +349,11 @@ class AggregatorService(BusService):
             idx = keys.STREAM_INDEX.get(key[key.rfind("/") + 1:], 0)
 
             def on_sample(sample: Any, got: set[int] = got, idx: int = idx) -> None:  # Zenoh thread: enqueue only
-                order = read_order(sample)
-                if order is not None and len(order) == 3 and len(order[2]) >= 4 * idx + 4:
-                    got.add(int.from_bytes(order[2][4 * idx:4 * idx + 4], "little"))
+                own = own_index(read_order(sample), idx)
+                if own is not None:
+                    got.add(own)
                 self.fetched += 1
                 route(sample)
-
 
             def on_done(key: str = key, first: int = first, last: int = last, got: set[int] = got) -> None:
                 # after its replies, on the same queue: what the cache did not return is gone

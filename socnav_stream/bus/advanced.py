@@ -260,6 +260,14 @@ def read_order(sample: Any) -> tuple[bytes, int] | tuple[bytes, int, bytes] | No
     return None
 
 
+def own_index(order: Any, index: int | None) -> int | None:
+    """A message's own index in its stream, from its `read_order` attachment: position `index` (the
+    stream's place in `wire.keys.STREAMS`) of its send vector; None without a vector or an index."""
+    if index is None or order is None or len(order) != 3 or len(order[2]) < 4 * index + 4:
+        return None
+    return int.from_bytes(order[2][4 * index:4 * index + 4], "little")
+
+
 _MAX_SKIPPED = 64  # given-up counter ranges remembered per producer (stragglers of older ones pass)
 
 

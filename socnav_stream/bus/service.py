@@ -263,13 +263,13 @@ class BusService:
             already and dropped here, unqueued (counted in `history_skipped`): a restarted service's history
             replay of the producers' caches. Only routes with order.
         """
-        from socnav_stream.bus.advanced import read_order
+        from socnav_stream.bus.advanced import own_index, read_order
 
         put, monotonic, time_ns = self._inbox.put, time.monotonic, time.time_ns
         table = {leaf: (kind, "priority" if pri else "bulk", self.on_full == "block" and not pri and not force,
                         order) for leaf, (kind, pri, order) in routes.items()}
         anything = table.get("") if len(table) == 1 else None
-        index, from_bytes = keys.STREAM_INDEX, int.from_bytes
+        index = keys.STREAM_INDEX
 
         def on_sample(sample: Any) -> None:
             key = str(sample.key_expr)
@@ -279,9 +279,8 @@ class BusService:
                 return
             kind, queue, block, order = route
             extra = read_order(sample) if order else None
-            if handled and extra is not None and len(extra) == 3 and (h := handled.get(key)) is not None \
-                    and h[0] == extra[0] and (i := index.get(leaf)) is not None and 4 * i + 4 <= len(extra[2]) \
-                    and from_bytes(extra[2][4 * i:4 * i + 4], "little") < h[1]:
+            if handled and extra is not None and (h := handled.get(key)) is not None and h[0] == extra[0] \
+                    and (own := own_index(extra, index.get(leaf))) is not None and own < h[1]:
                 self.history_skipped += 1
                 return
             item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(), extra)
