@@ -235,8 +235,8 @@ class BusService:
         self._stopped = False
         self._throttle = _Throttle()
         self._dropped_reported = 0
-        self.history_skipped = 0  # replayed messages handled already, dropped unqueued (`routing_callback`)
         self._dropped_report_at = 0.0
+        self.history_skipped = 0  # replayed messages handled already, dropped unqueued (`routing_callback`)
 
     # ------------------------------------------------------------------ declarations (call from on_start)
 
@@ -273,14 +273,13 @@ class BusService:
 
         def on_sample(sample: Any) -> None:
             key = str(sample.key_expr)
-            leaf = key[key.rfind("/") + 1:]
-            route = anything or table.get(leaf)
+            route = anything or table.get(key[key.rfind("/") + 1:])
             if route is None:
                 return
             kind, queue, block, order = route
             extra = read_order(sample) if order else None
             if handled and extra is not None and (h := handled.get(key)) is not None and h[0] == extra[0] \
-                    and (own := own_index(extra, index.get(leaf))) is not None and own < h[1]:
+                    and (own := own_index(extra, index.get(key[key.rfind("/") + 1:]))) is not None and own < h[1]:
                 self.history_skipped += 1
                 return
             item = Inbound(kind, key, sample.payload.to_bytes(), monotonic(), time_ns(), extra)
