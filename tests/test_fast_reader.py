@@ -24,7 +24,7 @@ from test_validate import BASE, CORPUS, PATHS, json_values, make_traj
 
 from socnav_stream.errors import SocnavError
 from socnav_stream.features import episode_arrays
-from socnav_stream.features.fast import ParsedEpisode, fast_episode, load_episode, parse_episode
+from socnav_stream.features.fast import ParsedEpisode, compiled_episode, fast_episode, load_episode, parse_episode
 from socnav_stream.spec import read_trajectory
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow,
@@ -44,15 +44,28 @@ def outcome(fn, path: Path) -> tuple[str, Any]:
 
 
 def assert_same(path: Path) -> tuple[str, Any]:
-    """Both paths agree on `path`; returns the pydantic path's outcome."""
+    """Both paths agree on `path`, and so does each tier of the shortcut on its own (the compiled tier,
+    when it does not defer, and the msgspec tier); returns the pydantic path's outcome."""
     kind_s, slow_out = outcome(slow, path)
     kind_f, fast_out = outcome(load_episode, path)
     assert kind_f == kind_s, (kind_f, fast_out, kind_s, slow_out)
+    data = path.read_bytes() if path.is_file() else None
     if kind_s != "ok":
         assert fast_out == slow_out
-        if path.is_file():
-            assert fast_episode(path.read_bytes()) is None  # the shortcut never accepts a rejected file
+        if data is not None:
+            assert fast_episode(data) is None  # the shortcut never accepts a rejected file
+            assert compiled_episode(data) is None
         return kind_s, slow_out
+    assert_same_episode(fast_out, slow_out)
+    if data is not None:
+        for tier in (compiled_episode(data), fast_episode(data, compiled=False)):
+            if tier is not None:
+                assert_same_episode(tier, slow_out)
+    return kind_s, slow_out
+
+
+def assert_same_episode(fast_out: ParsedEpisode, slow_out: ParsedEpisode) -> None:
+    """Identical arrays (values, signs of zero, dtypes, shapes, C order, writable), context and label."""
     assert fast_out.context_description == slow_out.context_description
     assert fast_out.label == slow_out.label and type(fast_out.label) is type(slow_out.label)
     a, b = fast_out.arrays, slow_out.arrays
@@ -62,9 +75,9 @@ def assert_same(path: Path) -> tuple[str, Any]:
             assert x.dtype == y.dtype and x.shape == y.shape, f.name
             assert np.array_equal(x, y, equal_nan=True), f.name
             assert np.array_equal(np.signbit(x), np.signbit(y)), f.name  # -0.0 stays -0.0
+            assert x.flags.c_contiguous and x.flags.writeable, f.name
         else:
             assert x == y, f.name
-    return kind_s, slow_out
 
 
 def write(tmp_path: Path, name: str, data: bytes | dict) -> Path:
@@ -242,6 +255,29 @@ BYTES_CASES = {
     "invalid_utf8_in_unknown_key": _text_case('"zz": "\xff"').replace(b"\xc3\xbf", b"\xff"),
     "utf16": json.dumps(make_traj(3)).encode("utf-16"),
     "exponent_floats": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 2E0').encode(),
+    # the compiled tier's own edges (it defers on all but the first three; the result must not change)
+    "escapes_in_unused_strings": _text_case('"metadata": "{\\"a\\": \\"b\\\\n\\u00e9\\/\\t\\b\\f\\r\\"}"'),
+    "minus_zero_integer": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": -0').encode(),
+    "minus_zero_float": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": -0.0e0').encode(),
+    "escape_in_context_description": _text_case('"context_description": "a\\nb"'),
+    "escaped_key_duplicate": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 2.0, "\\u0078": 5').encode(),
+    "escaped_shape_type": json.dumps(make_traj(3)).replace('"type": "circle"', '"type": "circl\\u0065"').encode(),
+    "invalid_escape": _text_case('"zz": "a\\qb"'),
+    "short_unicode_escape": _text_case('"zz": "a\\u00e"'),
+    "nul_in_a_string": _text_case('"zz": "a\u0000b"'),  # a raw NUL byte
+    "nul_after_the_document": json.dumps(make_traj(3)).encode() + b"\x00",
+    "duplicate_key_in_a_frame": json.dumps(make_traj(3)).replace('"timestamp": 0.1',
+                                                                 '"timestamp": 0.1, "timestamp": 0.15').encode(),
+    "deep_63_unknown": _text_case('"zz": ' + "[" * 63 + "]" * 63),
+    "deep_65_unknown": _text_case('"zz": ' + "[" * 65 + "]" * 65),
+    "subnormal": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 4.9e-324').encode(),
+    "underflow_to_zero": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": -1e-400').encode(),
+    "grid_strict_ints": _text_case('"grid": {"width": 2, "height": 1, "cell_size": 0.5, "x_orig": 0, "y_orig": 0, '
+                                   '"angle_orig": 0, "data": [[0, -1]]}'),
+    "grid_float_in_data": _text_case('"grid": {"width": 2, "height": 1, "data": [[0, 1.0]]}'),
+    "grid_null_in_data": _text_case('"grid": {"width": 2, "height": 1, "data": [[0, null]]}'),
+    "leading_zero": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 02.0').encode(),
+    "trailing_comma": json.dumps(make_traj(3)).replace('"x": 2.0', '"x": 2.0,').encode(),
     # the digit-run check probes every 4300th byte: runs just over and at the limit, at several offsets
     **{f"digits_{n}_after_{pad}_spaces": ('{' + " " * pad + '"zz": ' + "7" * n + ", "
                                           + json.dumps(make_traj(3))[1:]).encode()
@@ -252,6 +288,53 @@ BYTES_CASES = {
 @pytest.mark.parametrize("name", sorted(BYTES_CASES))
 def test_bytes_cases(name, tmp_path):
     assert_same(write(tmp_path, name, BYTES_CASES[name]))
+
+
+# ---------------------------------------------------------------- the compiled tier (features/_reader.c)
+
+
+def test_the_compiled_tier_is_built():
+    from socnav_stream.features import fast
+
+    assert fast._reader is not None, "socnav_stream.features._reader is not built (pip install -e . needs a C compiler)"
+
+
+@pytest.mark.parametrize("name", ["escapes_in_unused_strings", "minus_zero_integer", "minus_zero_float",
+                                  "grid_strict_ints", "subnormal", "underflow_to_zero", "deep_63_unknown"])
+def test_the_compiled_tier_takes_these(name):
+    assert compiled_episode(BYTES_CASES[name]) is not None
+
+
+def test_the_compiled_tier_takes_simulator_files_and_the_fuzz_base():
+    from socnav_stream.sim.scenario import Scenario, run_episode
+
+    for seed in (0, 1):
+        data = json.dumps(run_episode(Scenario.from_seed(seed))).encode()
+        assert compiled_episode(data) is not None
+        assert_same_episode(compiled_episode(data), fast_episode(data, compiled=False))
+    assert compiled_episode(json.dumps(BASE).encode()) is not None
+
+
+_NUMBER = st.from_regex(r"-?(0|[1-9][0-9]{0,24})(\.[0-9]{1,24})?([eE][+-]?[0-9]{1,3})?", fullmatch=True)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(_NUMBER | st.floats(allow_nan=False, allow_infinity=False).map(repr).map(lambda t: t.replace("inf", "1"))
+       | st.tuples(st.floats(allow_nan=False, allow_infinity=False), st.integers(0, 25), st.sampled_from("efg"))
+       .map(lambda a: f"{a[0]:.{a[1]}{a[2]}}"))
+def test_compiled_numbers_are_float_of_the_token(tmp_path, token):
+    # any JSON number token, as text: the compiled tier gives float() of what json.loads reads, bit for bit
+    try:
+        expected = float(json.loads(token))
+    except ValueError:  # e.g. "nan" from a format, or not JSON: the tier must then defer
+        expected = None
+    text = json.dumps(make_traj(3)).replace('"x": 2.0', f'"x": {token}', 1)
+    got = compiled_episode(text.encode())
+    if got is not None:
+        assert expected is not None and math.isfinite(expected)
+        value = float(got.arrays.people[0, 1, 1])  # the first '"x": 2.0' is frame 0's second person
+        assert value == expected and math.copysign(1, value) == math.copysign(1, expected), (token, value)
+    assert_same(write(tmp_path, "tok", text.encode()))
 
 
 @settings(max_examples=300, deadline=None)

@@ -34,6 +34,11 @@ import numpy as np
 from socnav_stream.errors import UnreadableFileError
 from socnav_stream.features.arrays import CIRCLE, RECTANGLE, EpisodeArrays, episode_arrays
 
+try:  # the optional compiled first tier (setup.py); without it the msgspec tier does everything
+    from socnav_stream.features import _reader
+except ImportError:  # pragma: no cover - a build without a C compiler
+    _reader = None
+
 PathLike = str | os.PathLike[str]
 
 # msgspec's JSON decoder never yields a non-finite float: NaN/Infinity are not JSON, and numbers beyond
@@ -173,16 +178,31 @@ def plain_json(data: bytes) -> bytes | None:
     return data
 
 
-def fast_episode(data: bytes) -> ParsedEpisode | None:
-    """The shortcut alone: the episode of plainly valid, canonical JSON bytes, or None to defer to pydantic."""
+def fast_episode(data: bytes, compiled: bool = True) -> ParsedEpisode | None:
+    """The shortcut alone: the episode of plainly valid, canonical JSON bytes, or None to defer to pydantic.
+
+    compiled: try the compiled tier (`_reader`, when built) before the msgspec tier."""
     plain = plain_json(data)
     if plain is None:
         return None
+    if compiled and _reader is not None and plain.isascii():
+        parsed = _reader.parse(plain)
+        if parsed is not None:
+            return _compiled_episode(parsed)
     try:
         raw = _DECODER.decode(plain)
     except (msgspec.DecodeError, RecursionError):  # msgspec.ValidationError is a DecodeError
         return None
     return episode_of(raw)
+
+
+def compiled_episode(data: bytes) -> ParsedEpisode | None:
+    """The compiled tier alone (None: it defers, or it is not built); for tests and benchmarks."""
+    plain = plain_json(data)
+    if plain is None or _reader is None or not plain.isascii():
+        return None
+    parsed = _reader.parse(plain)
+    return None if parsed is None else _compiled_episode(parsed)
 
 
 # the decoded struct, for decoders that hold a trajectory inside a larger message (the worker's announcement)
@@ -226,8 +246,8 @@ def episode_of(raw: _Trajectory) -> ParsedEpisode | None:
     object_cols = [[o.x for o in objs], [o.y for o in objs], [o.angle for o in objs],
                    [o.shape.length for o in objs], [o.shape.width for o in objs],
                    [CIRCLE if k == "circle" else RECTANGLE for k in kinds]]
-    people_a, people_mask = _pad(person_cols, n_people)
-    objects_a, objects_mask = _pad(object_cols, n_objects)
+    people_a, people_mask = _pad(_rows(person_cols), n_people)
+    objects_a, objects_mask = _pad(_rows(object_cols), n_objects)
     walls = np.asarray(raw.walls, dtype=float).reshape(-1, 4)
     circle = shapes[0].type.lower() == "circle"
     arrays = EpisodeArrays(cols[0].copy(), cols[1:6].T.copy(), cols[6:11].T.copy(), people_a, people_mask,
@@ -235,18 +255,34 @@ def episode_of(raw: _Trajectory) -> ParsedEpisode | None:
     return ParsedEpisode(arrays, raw.context_description, raw.label, True)
 
 
-def _pad(columns: list[list[float]], counts: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-entity columns (flat over frames) + per-frame counts -> (N, max count, width) array and mask."""
-    n, width = len(counts), len(columns)
-    m = max(counts) if n else 0
-    total = len(columns[0])
-    if total == n * m:  # the same number in every frame (none included): a reshape, no scatter
-        rows = np.array(columns, dtype=float).reshape(width, n, m)
-        return np.ascontiguousarray(rows.transpose(1, 2, 0)), np.ones((n, m), dtype=bool)
+def _rows(columns: list[list[float]]) -> np.ndarray:
+    """Per-entity columns (flat over frames) -> (entities, columns) array."""
+    return np.array(columns, dtype=float).reshape(len(columns), -1).T
+
+
+def _pad(rows: np.ndarray, counts: list[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-entity rows (flat over frames, in order) + per-frame counts -> (N, max count, width) and mask."""
+    n, width = len(counts), rows.shape[1]
+    m = int(max(counts)) if n else 0
+    if len(rows) == n * m:  # the same number in every frame (none included): a reshape, no scatter
+        return np.ascontiguousarray(rows.reshape(n, m, width)), np.ones((n, m), dtype=bool)
     mask = np.arange(m) < np.asarray(counts, dtype=np.int64)[:, None]
     out = np.zeros((n, m, width))
-    out[mask] = np.array(columns, dtype=float).reshape(width, total).T  # row-major: frame by frame, in order
+    out[mask] = rows  # row-major: frame by frame, in order
     return out, mask
+
+
+def _compiled_episode(parsed: tuple[Any, ...]) -> ParsedEpisode:
+    """The episode of `_reader.parse`'s flat float64 buffers (the same arrays `episode_of` builds, writable)."""
+    frames_b, people_b, n_people_b, objects_b, n_objects_b, walls_b, circle, context, label = parsed
+    frames = np.frombuffer(frames_b).reshape(-1, 11)
+    people_a, people_mask = _pad(np.frombuffer(people_b).reshape(-1, 4), np.frombuffer(n_people_b).astype(np.int64))
+    objects_a, objects_mask = _pad(np.frombuffer(objects_b).reshape(-1, 6),
+                                   np.frombuffer(n_objects_b).astype(np.int64))
+    arrays = EpisodeArrays(frames[:, 0].copy(), frames[:, 1:6].copy(), frames[:, 6:11].copy(), people_a,
+                           people_mask, objects_a, objects_mask, np.frombuffer(walls_b).reshape(-1, 4).copy(),
+                           bool(circle))
+    return ParsedEpisode(arrays, context, label, True)
 
 
 def parse_episode(data: bytes, name: str = "<input>") -> ParsedEpisode:

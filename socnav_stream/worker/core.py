@@ -49,7 +49,7 @@ import msgspec
 
 from socnav_stream.archive import EpisodeRef, ScoreStore
 from socnav_stream.errors import ContextError, InvalidId, SocnavError, UnknownContextError, UnreadableFileError
-from socnav_stream.features.fast import ParsedEpisode, TrajectoryStruct, episode_of, parse_episode, plain_json
+from socnav_stream.features.fast import ParsedEpisode, fast_episode, parse_episode, plain_json
 from socnav_stream.sn26.scorer import Scorer
 from socnav_stream.spec.reading import parse_json_bytes, parse_trajectory
 from socnav_stream.wire import keys
@@ -110,22 +110,22 @@ _HEADER_FIELDS = tuple(n for n in EpisodeClosed.model_fields if n != "trajectory
 assert all(f.alias is None for f in EpisodeClosed.model_fields.values())  # the JSON keys are the field names
 _NO_RAW = msgspec.Raw(b"")
 _Announcement = msgspec.defstruct(
-    "_Announcement", [*((n, msgspec.Raw, _NO_RAW) for n in _HEADER_FIELDS), ("trajectory", TrajectoryStruct | None,
-                                                                            None)], gc=False)
+    "_Announcement", [(n, msgspec.Raw, _NO_RAW) for n in (*_HEADER_FIELDS, "trajectory")], gc=False)
 _ANNOUNCEMENT = msgspec.json.Decoder(_Announcement)
 
 
 def read_announcement(payload: bytes) -> tuple[bytes, ParsedEpisode, Any] | None:
-    """Decode an announcement with an inline trajectory in one pass: (its header as JSON without the
-    trajectory, for the wire model; the trajectory's arrays; the decoded structs, which the caller may keep
-    to free them later: that takes ~5 % of the decode), or None to take the general path
-    (`split_inline`, then the wire model and `parse_episode`): no inline trajectory, or anything the fast
-    reader defers (the general path then gives every error message).
+    """Decode an announcement with an inline trajectory: (its header as JSON without the trajectory, for
+    the wire model; the trajectory's arrays; the decoded header struct, which the caller may keep to free
+    later), or None to take the general path (`split_inline`, then the wire model and `parse_episode`):
+    no inline trajectory, or anything the fast reader defers (the general path then gives every error
+    message).
 
-    One msgspec decode reads the header fields as raw JSON and the trajectory into the fast reader's
-    structs, so the bytes are scanned once and no pydantic object is built per frame. The arrays are the
-    ones `parse_episode` builds from the trajectory's bytes: the same structs, and the same checks of the
-    bytes (`plain_json`, here over the whole announcement: it can only defer more often)."""
+    One msgspec pass finds the header fields and the trajectory as raw JSON (no object per value); the
+    trajectory's bytes then go to the fast reader (`fast_episode`: the compiled tier, else the msgspec
+    one), so the arrays are exactly the ones `parse_episode` builds from them, and no pydantic object is
+    built per frame. A BOM or bytes the reader is unsure of (`plain_json` of the whole announcement) take
+    the general path."""
     plain = plain_json(payload)
     if plain is None or len(plain) != len(payload):  # a BOM: the general path says what the wire model says
         return None
@@ -133,9 +133,10 @@ def read_announcement(payload: bytes) -> tuple[bytes, ParsedEpisode, Any] | None
         ann = _ANNOUNCEMENT.decode(payload)
     except (msgspec.DecodeError, RecursionError):
         return None
-    if ann.trajectory is None:
+    trajectory = bytes(ann.trajectory)
+    if trajectory in (b"", b"null"):
         return None
-    episode = episode_of(ann.trajectory)
+    episode = fast_episode(trajectory)
     if episode is None:
         return None
     parts = [b'"%s":%s' % (n.encode(), bytes(raw)) for n in _HEADER_FIELDS if (raw := getattr(ann, n)) != _NO_RAW]
