@@ -235,6 +235,17 @@ static int num(S *s, double *out) {
     return number(s, out, &is_int);
 }
 
+/* Consume the literal `lit` if the input starts with it; byte by byte, so the scan stops at the first
+ * difference (the trailing NUL at the latest) and never reads past the end, as memcmp may. */
+static int literal(S *s, const char *lit) {
+    const unsigned char *p = s->p;
+    for (; *lit; lit++, p++)
+        if (*p != (unsigned char)*lit)
+            return 0;
+    s->p = p;
+    return 1;
+}
+
 /* Any JSON value, checked and skipped (unknown keys, `goal.human`). */
 static int skip(S *s, int depth) {
     const unsigned char *k;
@@ -294,35 +305,17 @@ static int skip(S *s, int depth) {
             return DEFER;
         }
     case 't':
-        if (memcmp(s->p, "true", 4) == 0) {
-            s->p += 4;
-            return OK;
-        }
-        return DEFER;
+        return literal(s, "true") ? OK : DEFER;
     case 'f':
-        if (memcmp(s->p, "false", 5) == 0) {
-            s->p += 5;
-            return OK;
-        }
-        return DEFER;
+        return literal(s, "false") ? OK : DEFER;
     case 'n':
-        if (memcmp(s->p, "null", 4) == 0) {
-            s->p += 4;
-            return OK;
-        }
-        return DEFER;
+        return literal(s, "null") ? OK : DEFER;
     default:
         return num(s, &d);
     }
 }
 
-static int null(S *s) {
-    if (memcmp(s->p, "null", 4) == 0) {
-        s->p += 4;
-        return 1;
-    }
-    return 0;
-}
+static int null(S *s) { return literal(s, "null"); }
 
 /* Object iteration: `{` ws, then for each member the key (k, kl) with the position at its value. */
 #define OBJECT_BEGIN(s)                                    \
