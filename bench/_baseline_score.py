@@ -3,6 +3,7 @@
 What a user of the original pipeline runs to score files: for each file, `json.load`, the per-frame
 Python + shapely features (`bench/_loop_features.py`) and the torch SN26-GRU at batch 1 under
 `torch.no_grad()`, one JSON line {"name", "score"} per file on stdout. One thread (torch, BLAS).
+It prints its start-up CPU seconds (`startup-cpu-s S`) on stderr before the first file.
 `--state` is a `torch.save`d {"arch": Architecture.as_dict(), "state": state_dict} (written by
 bench/scoring.py); `--context-values` are the 10 context values.
 """
@@ -18,6 +19,7 @@ os.environ["MKL_NUM_THREADS"] = "1"
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
@@ -45,6 +47,8 @@ def main() -> int:
     module = SN26GRU(Architecture(**arch)).eval()
     module.load_state_dict(saved["state"])
     out = sys.stdout
+    # start-up CPU (interpreter, imports, model): bench/scoring.py subtracts it for all but one chunk
+    print(f"startup-cpu-s {time.process_time():.6f}", file=sys.stderr)
     for path in args.files:
         with open(path, encoding="utf-8") as fh:
             episode = json.load(fh)

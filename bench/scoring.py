@@ -23,11 +23,15 @@ onnxruntime intra_op_num_threads=1 through `Scorer(threads=1)`, torch.set_num_th
   * whole process over all N_FILES files (>= 1,000): `socnav score FILE... --json --model M --context-values
     ... --threads 1` (wall time from spawn to exit: interpreter start-up, imports, model load, reading,
     scoring, JSON output) vs `bench/_baseline_score.py FILE...` (the baseline as a process), both with
-    one-thread environment variables; every score of the two processes is compared (<= 1e-5).
-Every figure is a median of repeated passes after one warm-up pass, except the whole-process rows (ours:
-median of 3 runs, baseline: 1 run in the full mode). Times are CPU seconds of the single-threaded work
-(`time.process_time`; for the processes, the child's user + system time from `getrusage`), with the wall
-time beside them: on a shared machine the wall clock also counts the time other processes held the core.
+    one-thread environment variables; every score of the two processes is compared (<= 1e-5). The two
+    alternate: our process over all files, then the baseline process over one chunk of them, 3 times (2 in
+    `--quick`), and the baseline's figure is its chunks' sum minus the start-up of all chunks but one (each
+    chunk reports its own start-up CPU), so a slow stretch of the shared machine hits both sides.
+Every figure is a median of repeated passes after one warm-up pass (at least 3 interleaved rounds in the
+library comparison), except the whole-process rows (ours: median of the runs, baseline: the chunks' sum).
+Times are CPU seconds of the single-threaded work (`time.process_time`; for the processes, the child's
+user + system time from `getrusage`), with the wall time beside them: on a shared machine the wall clock
+also counts the time other processes held the core.
 """
 
 from __future__ import annotations
@@ -213,8 +217,8 @@ def write_files(episodes: list[dict], n_files: int, directory: Path) -> list[Pat
     return paths
 
 
-def run_process(cmd: list[str]) -> tuple[float, float, list[dict]]:
-    """(CPU s, wall s) from spawn to exit of a one-thread process, and its JSON output lines."""
+def run_process(cmd: list[str]) -> tuple[float, float, list[dict], str]:
+    """(CPU s, wall s) from spawn to exit of a one-thread process, its JSON output lines and its stderr."""
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -224,7 +228,12 @@ def run_process(cmd: list[str]) -> tuple[float, float, list[dict]]:
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if proc.returncode != 0:
         raise RuntimeError(f"{cmd[:4]}... exited {proc.returncode}: {proc.stderr.decode()[-2000:]}")
-    return cpu, elapsed, [json.loads(line) for line in proc.stdout.decode().splitlines()]
+    return cpu, elapsed, [json.loads(line) for line in proc.stdout.decode().splitlines()], proc.stderr.decode()
+
+
+def startup_cpu(stderr: str) -> float:
+    """The `startup-cpu-s S` that bench/_baseline_score.py prints before its first file."""
+    return next(float(line.split()[1]) for line in stderr.splitlines() if line.startswith("startup-cpu-s "))
 
 
 def torch_gru_one(module: SN26GRU, feats: np.ndarray) -> float:
@@ -387,7 +396,7 @@ def main() -> int:
         "loop": lambda: [loop_features(e, CONTEXT) for e in episodes[:n_lib]],
         "torch": lambda: [torch_gru_one(module, m) for m in lib_mats],
     }
-    timed = interleaved(main_fns, 10.0 if args.quick else 120.0, 1 if args.quick else 3, 50)
+    timed = interleaved(main_fns, 10.0 if args.quick else 120.0, 3, 50)
     t = {k: v[0] for k, v in timed.items()}
     tw = {k: v[1] for k, v in timed.items()}
     rounds = timed["ours"][2]
@@ -473,17 +482,28 @@ def main() -> int:
     ctx_args = ["--context-values", *(f"{v:g}" for v in CONTEXT)]
     ours_cmd = [sys.executable, "-m", "socnav_stream.cli", "score", *map(str, files), "--json", "--model",
                 str(model_path), "--threads", "1", *ctx_args]
-    base_cmd = [sys.executable, str(BENCH / "_baseline_score.py"), "--state", str(state_path), *ctx_args,
-                *map(str, files)]
+    base_cmd = [sys.executable, str(BENCH / "_baseline_score.py"), "--state", str(state_path), *ctx_args]
+    # interleaved: our whole process, then one chunk of the files through the baseline process, R times; the
+    # baseline's total is the sum of its chunks minus the start-up of every chunk but one (each chunk
+    # process reports its start-up CPU), so both sides sample the same stretch of a noisy machine
+    n_rounds = 2 if args.quick else 3
+    chunks = [list(c) for c in np.array_split(np.array([str(f) for f in files]), n_rounds)]
     ours_runs: list[tuple[float, float]] = []
     ours_out: list[dict] = []
-    for _ in range(1 if args.quick else 3):
-        cpu, elapsed, ours_out = run_process(ours_cmd)
+    base_cpu = base_wall = base_extra = 0.0
+    base_out: list[dict] = []
+    for r, chunk in enumerate(chunks):
+        cpu, elapsed, ours_out, _ = run_process(ours_cmd)
         ours_runs.append((cpu, elapsed))
-    t_base_proc, w_base_proc, base_out = run_process(base_cmd)
+        cpu, elapsed, out, err = run_process([*base_cmd, *chunk])
+        base_cpu, base_wall, base_out = base_cpu + cpu, base_wall + elapsed, base_out + out
+        if r:
+            base_extra += startup_cpu(err)
+    t_base_proc = base_cpu - base_extra
+    w_base_proc = base_wall - base_extra  # the start-up is CPU-bound: its wall time ~ its CPU time
     t_ours_proc = statistics.median(c for c, _ in ours_runs)
     w_ours_proc = statistics.median(w for _, w in ours_runs)
-    startup, w_startup, _ = run_process([sys.executable, "-c", "import socnav_stream.cli, onnxruntime"])
+    startup, w_startup, _, _ = run_process([sys.executable, "-c", "import socnav_stream.cli, onnxruntime"])
     assert len(ours_out) == len(base_out) == n_files
     proc_diff = max(abs(a["score"] - b["score"]) for a, b in zip(ours_out, base_out, strict=True))
     assert all(a["name"] == b["name"] for a, b in zip(ours_out, base_out, strict=True))
@@ -501,6 +521,8 @@ def main() -> int:
          f"{n_files / t_base_proc:.1f}", f"{1e3 * t_base_proc / n_files:.2f}", ""),
     ]
     print(table(("process", "CPU s (wall)", "files/s", "CPU ms per file", "baseline/ours (wall)"), prow))
+    print(f"  the baseline ran in {n_rounds} chunks interleaved with our runs; {base_extra:.2f} s of start-up CPU of "
+          f"all chunks but the first is subtracted from its CPU and wall time")
     print(f"  start-up alone (python -c 'import socnav_stream.cli, onnxruntime'): {startup:.2f} s CPU "
           f"({w_startup:.2f} s wall); every score of the two processes agrees to {proc_diff:.1e}")
 

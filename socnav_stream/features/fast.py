@@ -1,20 +1,29 @@
 """Trajectory JSON bytes straight to `EpisodeArrays`, without a pydantic object per frame.
 
 The pydantic models (`socnav_stream.spec.trajectory`) stay the public contract and the validator's path;
-this module is the scorer's, the worker's and the trainer's shortcut to the same arrays. msgspec decodes
-the bytes into typed structs (in C) whose declarations mirror the models field by field, with the same
-rules expressed as checks msgspec runs itself: finite numbers (msgspec rejects NaN/Infinity and numbers
-beyond the float range), no booleans or strings for numbers, strict integers in the grid, the same
-literals, required keys and `label` in [0, 1]. A short Python pass then flattens the structs into
-per-column lists and numpy arrays.
+this module is the scorer's, the worker's and the trainer's shortcut to the same arrays, in two tiers.
+
+The compiled tier (`_reader.c`, built by setup.py when a C compiler is present; optional) reads ASCII
+bytes in one pass straight into flat float64 buffers: no Python object per value. It takes only a strict
+subset of what the msgspec tier takes, with the same rules, and defers to it on anything else (escapes in
+keys or in the returned strings, duplicate keys, `null` for a value, other shape spellings, a polygon
+object, nesting beyond 64 levels in an unknown key, a number its exact conversion cannot take). Numbers
+are what `float()` gives for the token, bit for bit (Clinger's exact fast path, else Python's own
+`PyOS_string_to_double`). ~4x faster than the msgspec tier on simulator files.
+
+The msgspec tier: msgspec decodes the bytes into typed structs (in C) whose declarations mirror the
+models field by field, with the same rules expressed as checks msgspec runs itself: finite numbers
+(msgspec rejects NaN/Infinity and numbers beyond the float range), no booleans or strings for numbers,
+strict integers in the grid, the same literals, required keys and `label` in [0, 1]. A short Python pass
+then flattens the structs into per-column lists and numpy arrays.
 
 Anything the shortcut is not sure about — invalid JSON or types, a value outside a rule, a file-format
 variant that `spec.reading` repairs (missing root `walls`, threshold aliases, old `radius`/`size`/
 `height`/goal layouts, the old grid origin), an empty sequence, a polygon object, a digit run long
 enough to hit Python's int-parsing limit, bytes that are not UTF-8 — is handed to the pydantic path
 (`trajectory_from_bytes` + `episode_arrays`), so every error message is exactly the one that path gives.
-The shortcut never accepts a file the pydantic path rejects (tests/test_fast_reader.py runs both over the
-test corpus).
+Neither tier ever accepts a file the pydantic path rejects (tests/test_fast_reader.py runs each tier and the
+pydantic path over the test corpus, edge cases and fuzzed files, and compares arrays bit for bit).
 It collects no warnings: use `read_trajectory(on_warning=...)` or `socnav validate` for those.
 
 Known difference: JSON nested within a few levels of Python's recursion limit (~990 levels) inside an
