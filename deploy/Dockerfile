@@ -4,6 +4,19 @@
 #   docker run --rm socnav-stream aggregator --archive /var/lib/socnav/archive --connect tcp/router:7447
 #
 # The Zenoh router is not in this image: use eclipse/zenoh (zenohd), see deploy/docker-compose.yml.
+#
+# Two stages: the first has a C compiler and builds the wheel with the compiled trajectory reader
+# (socnav_stream/features/_reader.c; without a compiler the package still works, only slower); the
+# second installs that wheel and carries no compiler.
+FROM python:3.11-slim AS build
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY pyproject.toml setup.py README.md ./
+COPY socnav_stream ./socnav_stream
+COPY exporters ./exporters
+RUN pip wheel --no-deps --wheel-dir /wheels . \
+    && python -m zipfile -l /wheels/*.whl | grep -q "features/_reader.*\.so"
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -11,11 +24,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-WORKDIR /src
-COPY pyproject.toml README.md ./
-COPY socnav_stream ./socnav_stream
-COPY exporters ./exporters
-RUN pip install . && cd / && rm -rf /src
+COPY --from=build /wheels /wheels
+RUN pip install /wheels/*.whl && rm -rf /wheels
 
 # An unprivileged user with a fixed uid, so that mounted keys and archives can be given to it
 # (chown 10001 on the host).

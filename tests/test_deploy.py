@@ -264,7 +264,11 @@ def test_compose_references_existing_files():
 def test_dockerfile():
     text = (DEPLOY / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
-    assert re.search(r"^RUN pip install \.", text, re.M)
+    # the build stage compiles the optional reader (setup.py) into the wheel; the final stage installs it
+    assert re.search(r"^FROM python:3\.11-slim AS build$", text, re.M) and "gcc" in text
+    assert re.search(r"^COPY pyproject\.toml setup\.py ", text, re.M)
+    assert re.search(r"^RUN pip wheel --no-deps --wheel-dir /wheels \.", text, re.M)
+    assert re.search(r"^RUN pip install /wheels/\*\.whl", text, re.M)
     user = re.findall(r"^USER (\S+)", text, re.M)
     assert user and user[-1].split(":")[0] not in ("root", "0")
     assert re.search(r'^ENTRYPOINT \["socnav"\]', text, re.M)
