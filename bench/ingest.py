@@ -13,7 +13,8 @@ a per-robot seq; one of them is checked with `wire.decode` first) to, in turn:
 A rate is *sustained* when the publisher actually offered it (achieved >= 99 % of the target), >= 99.9 %
 of what was sent was processed, nothing was dropped, and the backlog was gone within 1 s of the last send.
 Capacity: the publisher unpaced for one step against raw, "raw, queued" (the service's enqueue + one
-dequeuing thread that validates) and the aggregator. Aggregator RSS (VmRSS of this process, measured first
+dequeuing thread that validates), "raw, Zenoh FIFO channel" (the same without a Python callback: Zenoh's
+Rust-side queue drained by one thread) and the aggregator. Aggregator RSS (VmRSS of this process, measured first
 while the heap is fresh) with 0 and 100 open episodes of 600 robot samples each (and 100 more of 600 robot +
 600 humans samples). Logging is configured like the CLI (INFO) but written to /dev/null and counted.
 """
@@ -261,6 +262,42 @@ def run_queued(session: Any, pub: Publisher, names: list[str], rate: float | Non
     worker.join()
     return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"],
             "dropped": counts["dropped"], "drain": max(0.0, t_last - t_end), "depth": counts["depth"]}
+
+
+def run_channel(session: Any, pub: Publisher, names: list[str], rate: float | None, duration: float) -> dict[str, Any]:
+    """Like `run_queued`, with Zenoh's own FIFO channel handler instead of a Python callback: the samples wait
+    in a Rust-side queue and one thread drains it (`try_recv`, a short sleep when it is empty) and validates.
+    What the service's hand-off would cost without a Python callback per sample (not what the service does)."""
+    import zenoh
+
+    counts = {"ok": 0, "bad": 0, "dropped": 0, "depth": 0}
+    stop = threading.Event()
+    sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", zenoh.handlers.FifoChannel(20000))
+
+    def work() -> None:
+        while not stop.is_set():
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.0005)
+                continue
+            _ = (str(sample.key_expr), time.monotonic(), time.time_ns())  # what the service's callback reads
+            try:
+                decode(RobotSample, sample.payload.to_bytes())
+                counts["ok"] += 1
+            except Exception:
+                counts["bad"] += 1
+
+    worker = threading.Thread(target=work, daemon=True)
+    worker.start()
+    time.sleep(0.5)
+    sent, elapsed = pub.call("run", names, rate, duration, False)
+    t_end = time.perf_counter()
+    _, t_last = wait_count(lambda: counts["ok"] + counts["bad"], sent)
+    stop.set()
+    worker.join()
+    sub.undeclare()
+    return {"sent": sent, "elapsed": elapsed, "received": counts["ok"], "bad": counts["bad"], "dropped": 0,
+            "drain": max(0.0, t_last - t_end), "depth": 0}
 
 
 LIVE_PROFILE: Any = None  # a cProfile.Profile of the processing thread's batches during timed runs (--profile-live)
@@ -664,6 +701,7 @@ def main() -> int:
         runs = {"raw": lambda: run_raw(session, pub, names, None, duration),
                 "raw, decode_stream": lambda: run_raw_fast(session, pub, names, None, duration),
                 "raw, queued (the service's hand-off)": lambda: run_queued(session, pub, names, None, duration),
+                "raw, Zenoh FIFO channel drained by a thread": lambda: run_channel(session, pub, names, None, duration),
                 "aggregator": lambda k: run_aggregator(session, pub, names, None, duration,
                                                        Path(tmp.name) / f"agg-max-{k}")}
         for k in range(0 if args.rss_only else max(1, args.rounds)):

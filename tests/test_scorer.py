@@ -174,6 +174,31 @@ def test_cli_score_reports_bad_files_and_still_scores_good(small_model, tmp_path
     assert "good.json" in out.out and "invalid JSON" in out.out and "1 of 2 file(s)" in out.err  # each error once
 
 
+def test_cli_score_in_chunks_prints_what_one_batch_prints(small_model, tmp_path, capsys, monkeypatch):
+    # files are read, scored and printed a chunk at a time (bounded memory); the output must not change
+    from socnav_stream.cli import _model
+
+    path, _ = small_model
+    data = json.dumps(example_trajectory())
+    files = []
+    for i, text in enumerate([data, "{", data, data.replace('"timestamp": 0.0', '"timestamp": 0.05', 1), "[]"]):
+        files.append(tmp_path / f"f{i}.json")
+        files[-1].write_text(text)
+    outputs = []
+    for chunk in (1000, 2, 1):
+        monkeypatch.setattr(_model, "SCORE_CHUNK", chunk)
+        for mode in ([], ["--json"]):
+            rc = main(["score", *map(str, files), "--model", str(path), "--context-values", *["50"] * 10, *mode])
+            out = capsys.readouterr()
+            outputs.append((rc, out.out, out.err))
+    assert all(o == outputs[0] for o in outputs[0::2]) and all(o == outputs[1] for o in outputs[1::2])
+    rc, out, err = outputs[1]
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert rc == 1 and "2 of 5 file(s)" in err
+    assert [r["name"] for r in rows] == [str(files[i]) for i in (0, 2, 3, 1, 4)]  # scored ones, then failures
+    assert [r["score"] is None for r in rows] == [False, False, False, True, True]
+
+
 def test_runtime_scoring_never_imports_torch(small_model, shared_data):
     path, _ = small_model
     code = (

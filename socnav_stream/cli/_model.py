@@ -45,40 +45,50 @@ def make_scorer(args: argparse.Namespace) -> Any:
     return scorer
 
 
+SCORE_CHUNK = 512  # files read, scored and printed at a time: memory stays bounded for any number of files
+
+
 def cmd_score(args: argparse.Namespace) -> int:
     from socnav_stream.cli._archive import load_episode_input
 
     scorer = make_scorer(args)
     info = scorer.info
     context: Any = args.context_values if args.context_values is not None else args.context
-    items, names, failures = [], [], []
-    for path in args.files:
-        try:  # the fast reader: bytes -> arrays, same rules and messages as read_trajectory
-            items.append((load_episode_input(path), context))
-            names.append(path)
-        except SocnavError as exc:
-            failures.append((path, str(exc)))
-    results = scorer.score_many(items, names=names)
     note = "" if info.human_aligned else "; its scores are NOT a human-aligned metric"
     if args.json and note:  # the table's last line says it otherwise: once either way
         print(f"socnav: note: model {info.model_id} was trained on {info.training_data}{note}", file=sys.stderr)
-    if args.json:
-        for r in results:
-            print(json.dumps(r.as_dict()))
-        for path, msg in failures:
-            print(json.dumps({"name": path, "score": None, "model_id": info.model_id, "error": msg}))
-    else:
-        width = max([len(n) for n in names] + [len(p) for p, _ in failures] + [4])
+    width = max([len(p) for p in args.files] + [4])
+    if not args.json:
         print(f"{'file':<{width}}  {'steps':>5}  {'SN26':>6}  context")
+    failures, bad = [], 0
+    # in chunks: each is read, batched by length, scored and printed before the next is read (a chunk of
+    # 512 files still fills length buckets of 32 with little padding)
+    for start in range(0, len(args.files), SCORE_CHUNK):
+        items, names = [], []
+        for path in args.files[start:start + SCORE_CHUNK]:
+            try:  # the fast reader: bytes -> arrays, same rules and messages as read_trajectory
+                items.append((load_episode_input(path), context))
+                names.append(path)
+            except SocnavError as exc:
+                failures.append((path, str(exc)))
+        results = scorer.score_many(items, names=names)
+        bad += sum(1 for r in results if r.error)
         for r in results:
+            if args.json:
+                print(json.dumps(r.as_dict()))
+                continue
             val = f"{r.value:6.3f}" if r.value is not None else "     -"
             ctx = r.context.source if r.context else "-"
             print(f"{r.name:<{width}}  {r.steps:>5}  {val}  {ctx}" + (f"  error: {r.error}" if r.error else ""))
-        for path, msg in failures:
+    for path, msg in failures:
+        if args.json:
+            print(json.dumps({"name": path, "score": None, "model_id": info.model_id, "error": msg}))
+        else:
             print(f"{path:<{width}}  {'-':>5}  {'-':>6}  error: {msg}")
+    if not args.json:
         print(f"model: {info.model_id} ({info.flavour}, {info.feature_mode} features; trained on "
               f"{info.training_data}{note})")
-    bad = len(failures) + sum(1 for r in results if r.error)
+    bad += len(failures)
     if bad:  # each error is printed once, in its row (or JSON object); this only sums up
         print(f"socnav: error: {bad} of {len(args.files)} file(s) could not be scored", file=sys.stderr)
     return 1 if bad else 0
