@@ -533,7 +533,9 @@ def main() -> int:
     gf_batched = flops / infer[32] / 1e9
     parse_share = 100 * t["parse"] / t["infer"]
     feat_share = 100 * t["features"] / t["infer"]
-    print(f"peak (numpy fp32 {PEAK_N}^3, 1 thread): {peak:.1f} GFLOP/s")
+    end_gf, _ = numpy_peak(PEAK_N, budget)  # the shared host's speed drifts: the same probe at the end
+    print(f"peak (numpy fp32 {PEAK_N}^3, 1 thread): {peak:.1f} GFLOP/s (used for the shares); the same probe at "
+          f"the end of the run: {end_gf:.1f} GFLOP/s")
     for what, ok, text in (
         ("library", ratio_lib >= RATIO_TARGET, f"library files -> scores: {ratio_lib:.1f}x the baseline"),
         ("process", ratio_proc >= RATIO_TARGET, f"socnav score as a whole process over {n_files} files: "
