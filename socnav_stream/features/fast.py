@@ -192,12 +192,14 @@ def fast_episode(data: bytes, compiled: bool = True) -> ParsedEpisode | None:
 
     compiled: try the compiled tier (`_reader`, when built) before the msgspec tier."""
     plain = plain_json(data)
-    if plain is None:
-        return None
-    if compiled and _reader is not None and plain.isascii():
-        parsed = _reader.parse(plain)
-        if parsed is not None:
-            return _compiled_episode(parsed)
+    return None if plain is None else plain_episode(plain, compiled)
+
+
+def plain_episode(plain: bytes, compiled: bool = True) -> ParsedEpisode | None:
+    """`fast_episode` of bytes `plain_json` has already passed (or a JSON value cut out of such bytes at
+    token boundaries, e.g. an announcement's trajectory: it cannot hold a longer digit run or broken UTF-8)."""
+    if compiled and (episode := _compiled(plain)) is not None:
+        return episode
     try:
         raw = _DECODER.decode(plain)
     except (msgspec.DecodeError, RecursionError):  # msgspec.ValidationError is a DecodeError
@@ -208,7 +210,11 @@ def fast_episode(data: bytes, compiled: bool = True) -> ParsedEpisode | None:
 def compiled_episode(data: bytes) -> ParsedEpisode | None:
     """The compiled tier alone (None: it defers, or it is not built); for tests and benchmarks."""
     plain = plain_json(data)
-    if plain is None or _reader is None or not plain.isascii():
+    return None if plain is None else _compiled(plain)
+
+
+def _compiled(plain: bytes) -> ParsedEpisode | None:
+    if _reader is None or not plain.isascii():
         return None
     parsed = _reader.parse(plain)
     return None if parsed is None else _compiled_episode(parsed)

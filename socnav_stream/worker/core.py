@@ -49,7 +49,7 @@ import msgspec
 
 from socnav_stream.archive import EpisodeRef, ScoreStore
 from socnav_stream.errors import ContextError, InvalidId, SocnavError, UnknownContextError, UnreadableFileError
-from socnav_stream.features.fast import ParsedEpisode, fast_episode, parse_episode, plain_json
+from socnav_stream.features.fast import ParsedEpisode, parse_episode, plain_episode, plain_json
 from socnav_stream.sn26.scorer import Scorer
 from socnav_stream.spec.reading import parse_json_bytes, parse_trajectory
 from socnav_stream.wire import keys
@@ -122,10 +122,10 @@ def read_announcement(payload: bytes) -> tuple[bytes, ParsedEpisode, Any] | None
     message).
 
     One msgspec pass finds the header fields and the trajectory as raw JSON (no object per value); the
-    trajectory's bytes then go to the fast reader (`fast_episode`: the compiled tier, else the msgspec
+    trajectory's bytes then go to the fast reader (`plain_episode`: the compiled tier, else the msgspec
     one), so the arrays are exactly the ones `parse_episode` builds from them, and no pydantic object is
-    built per frame. A BOM or bytes the reader is unsure of (`plain_json` of the whole announcement) take
-    the general path."""
+    built per frame. A BOM or bytes the reader is unsure of (`plain_json`, once, over the whole
+    announcement) take the general path."""
     plain = plain_json(payload)
     if plain is None or len(plain) != len(payload):  # a BOM: the general path says what the wire model says
         return None
@@ -136,7 +136,7 @@ def read_announcement(payload: bytes) -> tuple[bytes, ParsedEpisode, Any] | None
     trajectory = bytes(ann.trajectory)
     if trajectory in (b"", b"null"):
         return None
-    episode = fast_episode(trajectory)
+    episode = plain_episode(trajectory)  # cut out of bytes plain_json passed: not checked twice
     if episode is None:
         return None
     parts = [b'"%s":%s' % (n.encode(), bytes(raw)) for n in _HEADER_FIELDS if (raw := getattr(ann, n)) != _NO_RAW]
