@@ -62,11 +62,32 @@ def _routed(b, *keys_: str) -> None:
             p.undeclare()
 
 
+def _warmed(b, svc: Recorder) -> int:
+    """Put `t/bulk/warm` until the service has handled one, then return how many items it has handled.
+
+    Under CPU load, a put right after `_routed` sometimes never reached the service (9 of 80 runs with
+    both cores busy, then 0 of 80 with this warm-up first); the tests below count exact queue depths, so
+    they start from a link that has carried a sample."""
+    def seen() -> bool:
+        return any(i.key == "t/bulk/warm" for batch in svc.batches for i in batch)
+
+    for _ in range(20):
+        b.put("t/bulk/warm", b"w")
+        try:
+            wait_until(seen, timeout=1.0)
+            break
+        except AssertionError:
+            continue
+    wait_until(seen, message="a warm-up sample handled")
+    return len(svc.kinds())
+
+
 def test_batches_priority_first_and_handler_errors_do_not_stop_it(bus_pair):
     a, b = bus_pair
     svc = Recorder(a, ident="w-prio").start()
     try:
         _routed(b, "t/bulk/x", "t/pri/x")
+        warm = _warmed(b, svc)
         svc.hold.clear()
         b.put("t/bulk/first", b"1")  # the thread takes this and then waits in handle_batch
         wait_until(svc.held.is_set)
@@ -76,8 +97,8 @@ def test_batches_priority_first_and_handler_errors_do_not_stop_it(bus_pair):
             b.put(f"t/pri/{i}", b"p")
         wait_until(lambda: svc.queue_depth() == 8)
         svc.hold.set()
-        wait_until(lambda: len(svc.kinds()) == 9)
-        second = svc.batches[1]
+        wait_until(lambda: len(svc.kinds()) == warm + 9)
+        second = svc.batches[-1]
         assert [i.kind for i in second] == ["pri"] * 3 + ["bulk"] * 5  # one batch, priority first
         assert [i.key for i in second[:3]] == [f"t/pri/{i}" for i in range(3)]  # FIFO within a queue
         assert svc.counters["internal_errors"] == 1
@@ -94,6 +115,7 @@ def test_overflow_is_counted_and_reported_as_own_drop(bus_pair):
     svc = Recorder(a, ident="w-full", bulk_size=3).start()
     try:
         _routed(b, "t/bulk/x", "t/pri/x")
+        warm = _warmed(b, svc)
         svc.hold.clear()
         b.put("t/bulk/first", b"1")
         wait_until(svc.held.is_set)
@@ -104,7 +126,7 @@ def test_overflow_is_counted_and_reported_as_own_drop(bus_pair):
         svc.hold.set()
         (rec,) = errors.wait_for(lambda s: s.json(keys.SERVICE_ERRORS), message="a queue-full error record")
         assert rec["kind"] == "queue-full" and "7" in rec["reason"] and rec["source"] == "w-full"
-        wait_until(lambda: len(svc.kinds()) == 4)
+        wait_until(lambda: len(svc.kinds()) == warm + 4)
     finally:
         svc.stop()
         sub.undeclare()
