@@ -246,77 +246,6 @@ static int literal(S *s, const char *lit) {
     return 1;
 }
 
-/* Any JSON value, checked and skipped (unknown keys, `goal.human`). */
-static int skip(S *s, int depth) {
-    const unsigned char *k;
-    Py_ssize_t kl;
-    double d;
-    if (depth > MAX_DEPTH)
-        return DEFER;
-    switch (*s->p) {
-    case '"':
-        return any_string(s);
-    case '{':
-        s->p++;
-        ws(s);
-        if (*s->p == '}') {
-            s->p++;
-            return OK;
-        }
-        for (;;) {
-            TRY(string(s, &k, &kl));
-            ws(s);
-            if (*s->p != ':')
-                return DEFER;
-            s->p++;
-            ws(s);
-            TRY(skip(s, depth + 1));
-            ws(s);
-            if (*s->p == ',') {
-                s->p++;
-                ws(s);
-                continue;
-            }
-            if (*s->p == '}') {
-                s->p++;
-                return OK;
-            }
-            return DEFER;
-        }
-    case '[':
-        s->p++;
-        ws(s);
-        if (*s->p == ']') {
-            s->p++;
-            return OK;
-        }
-        for (;;) {
-            TRY(skip(s, depth + 1));
-            ws(s);
-            if (*s->p == ',') {
-                s->p++;
-                ws(s);
-                continue;
-            }
-            if (*s->p == ']') {
-                s->p++;
-                return OK;
-            }
-            return DEFER;
-        }
-    case 't':
-        return literal(s, "true") ? OK : DEFER;
-    case 'f':
-        return literal(s, "false") ? OK : DEFER;
-    case 'n':
-        return literal(s, "null") ? OK : DEFER;
-    default:
-        return num(s, &d);
-    }
-}
-
-static int null(S *s) { return literal(s, "null"); }
-
 /* Object iteration: `{` ws, then for each member the key (k, kl) with the position at its value. */
 #define OBJECT_BEGIN(s)                                    \
     if (*(s)->p != '{')                                    \
@@ -374,6 +303,41 @@ static int null(S *s) { return literal(s, "null"); }
     }                                                      \
     return DEFER;                                          \
     }
+
+/* Any JSON value, checked and skipped (unknown keys, `goal.human`). */
+static int skip(S *s, int depth) {
+    double d;
+    if (depth > MAX_DEPTH)
+        return DEFER;
+    switch (*s->p) {
+    case '"':
+        return any_string(s);
+    case '{': {
+        OBJECT_BEGIN(s)
+        (void)k;
+        (void)kl;
+        TRY(skip(s, depth + 1));
+        OBJECT_END(s)
+        return OK;
+    }
+    case '[': {
+        ARRAY_BEGIN(s)
+        TRY(skip(s, depth + 1));
+        ARRAY_END(s)
+        return OK;
+    }
+    case 't':
+        return literal(s, "true") ? OK : DEFER;
+    case 'f':
+        return literal(s, "false") ? OK : DEFER;
+    case 'n':
+        return literal(s, "null") ? OK : DEFER;
+    default:
+        return num(s, &d);
+    }
+}
+
+static int null(S *s) { return literal(s, "null"); }
 
 #define KEY(lit) (kl == (Py_ssize_t)(sizeof(lit) - 1) && memcmp(k, lit, sizeof(lit) - 1) == 0)
 /* a known key seen twice defers (msgspec and json.loads keep the last; this tier does not bother) */
