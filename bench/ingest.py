@@ -270,7 +270,7 @@ def run_channel(session: Any, pub: Publisher, names: list[str], rate: float | No
     What the service's hand-off would cost without a Python callback per sample (not what the service does)."""
     import zenoh
 
-    counts = {"ok": 0, "bad": 0, "dropped": 0, "depth": 0}
+    counts = {"ok": 0, "bad": 0}
     stop = threading.Event()
     sub = session.declare_subscriber(f"socnav/{FLEET}/*/robot", zenoh.handlers.FifoChannel(20000))
 
